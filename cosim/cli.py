@@ -1,0 +1,148 @@
+"""The ``cosim`` command line. User mistakes end with one line on stderr and exit code 2.
+
+This module is the application layer: like ``cosim.monolithic`` it may import the node packages,
+lazily, inside the command that needs them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from cosim import __version__
+from cosim.progress import Progress
+from cosim.scenario import Scenario, ScenarioError, load
+
+
+class UserError(Exception):
+    """A mistake in the command line or its inputs: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise UserError(f"{self.prog}: {message}")
+
+
+def _scenario(args: argparse.Namespace) -> Scenario:
+    return load(args.scenario, args.set)
+
+
+def _add_scenario(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario TOML file, e.g. scenarios/paper.toml")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario value, e.g. --set robot.mass_kg=500 (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _write_json(path: Path, data: dict) -> None:
+    path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+
+
+def cmd_mono(args: argparse.Namespace) -> int:
+    sc = _scenario(args)
+    from cosim import monolithic
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.toml").write_text(sc.text, encoding="utf-8")
+    progress = Progress("mono", sc.n_steps, enabled=not args.quiet)
+    result = monolithic.run(sc, out, progress=progress)
+    progress.close()
+    summary = {
+        "kind": "monolithic",
+        "scenario": sc.name,
+        "scenario_file": sc.source,
+        "overrides": sc.overrides,
+        "version": __version__,
+        "micro_step_s": sc.micro_step,
+        "duration_s": sc.duration,
+        "rows": result.rows,
+        "wall_time_s": round(result.wall_s, 4),
+        "peak_abs": result.peaks,
+        "timeseries": "timeseries.npy",
+    }
+    _write_json(out / "summary.json", summary)
+    print(f"mono: {sc.n_steps} steps of {sc.micro_step:g} s in {result.wall_s:.2f} s wall -> {out}/timeseries.npy")
+    return 0
+
+
+def cmd_forces(args: argparse.Namespace) -> int:
+    sc = _scenario(args)
+    if not args.revolutions > 0:
+        raise UserError(f"--revolutions = {args.revolutions}: expected a positive number")
+    from workpiece_node import analytic
+    from workpiece_node.forces import COLUMNS, RigidCut
+
+    start = None if args.start_x_mm is None else args.start_x_mm * 1e-3
+    cut = RigidCut.from_scenario(sc, start)
+    total = int(round(args.revolutions * cut.samples_per_revolution))
+    progress = Progress("forces", total, enabled=not args.quiet)
+    t0 = time.perf_counter()
+    sums = [0.0, 0.0, 0.0]
+    peaks = [0.0, 0.0, 0.0]
+    path = Path(args.csv)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(COLUMNS)
+        done = 0
+        while done < total:
+            block = cut.advance(min(65536, total - done))
+            w.writerows(block.tolist())
+            for i in range(3):
+                sums[i] += float(block[:, 1 + i].sum())
+                peaks[i] = max(peaks[i], float(abs(block[:, 1 + i]).max()))
+            done += len(block)
+            progress(done, total)
+    progress.close()
+    wall = time.perf_counter() - t0
+    mean = [s / total for s in sums]
+    closed = analytic.scenario_average_forces(sc)
+    print(f"forces: {args.revolutions:g} revolutions, {total} samples in {wall:.2f} s -> {path}")
+    print("         mean Fx, Fy, Fz [N]   " + ", ".join(f"{v:8.3f}" for v in mean))
+    print("  Altintas closed form [N]   " + ", ".join(f"{v:8.3f}" for v in closed) +
+          "   (h = c sin phi; whole revolutions, steady cut)")
+    print("         peak |F| [N]        " + ", ".join(f"{v:8.3f}" for v in peaks))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="cosim", description="Co-simulation of robotic milling (robot + workpiece over Zenoh).")
+    p.add_argument("--version", action="version", version=f"cosim {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    m = sub.add_parser("mono", help="monolithic reference run")
+    _add_scenario(m)
+    m.add_argument("--out", required=True, help="output directory (timeseries.npy, summary.json)")
+    m.set_defaults(func=cmd_mono)
+
+    f = sub.add_parser("forces", help="cutting forces of a rigid tool at the nominal feed")
+    _add_scenario(f)
+    f.add_argument("--revolutions", type=float, default=10.0, help="spindle revolutions to simulate")
+    f.add_argument("--csv", required=True, help="output CSV (t_s, Fx_N, Fy_N, Fz_N, spindle_angle_rad, torque_N_m)")
+    f.add_argument("--start-x-mm", type=float, default=None,
+                   help="tool centre x at t = 0 (default: mid-block, steady cut; negative: before the entry face)")
+    f.set_defaults(func=cmd_forces)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.func(args))
+    except (UserError, ScenarioError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

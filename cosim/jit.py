@@ -1,0 +1,34 @@
+"""numba's ``njit`` with a compile cache that follows every kernel source file.
+
+numba's own cache is checked against the file of the function it compiles only, so a kernel that
+calls a jitted function from another module keeps running the old callee after that module
+changes. Keying the cache directory on a hash of all the project's sources removes that trap.
+Import ``njit`` from here in every kernel module.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numba
+
+_PACKAGES = ("cosim", "robot_node", "workpiece_node", "master_node")
+
+
+def source_hash() -> str:
+    root = Path(__file__).resolve().parent.parent
+    digest = hashlib.sha1()
+    for pkg in _PACKAGES:
+        for path in sorted((root / pkg).glob("*.py")):
+            digest.update(path.name.encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+if "NUMBA_CACHE_DIR" not in os.environ:
+    _base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "cosim-numba"
+    numba.config.CACHE_DIR = str(_base / source_hash())
+
+njit = numba.njit

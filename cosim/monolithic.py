@@ -1,0 +1,183 @@
+"""The monolithic reference: robot, tool tip and workpiece in one integrator, no exchange.
+
+This is the one module of ``cosim`` that composes both models (it imports ``robot_node`` and
+``workpiece_node``), because a reference must integrate both subsystems' equations together.
+
+Per micro step it uses the subsystems' own code (accelerations, coupling force, Newmark helpers,
+cutting force and geometry) and solves the coupled robot/tool Newmark step exactly, a 2x2 linear
+system per axis: the discrete equations a co-simulation converges to when it iterates each macro
+step (h = micro step) to convergence. The workpiece mass is coupled only through the cutting force,
+which both harnesses evaluate the same way (see ``workpiece_node.model``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from cosim.jit import njit
+
+from cosim.newmark import BETA, GAMMA, correct, effective_mass, predict
+from cosim.scenario import Scenario
+from cosim.timeseries import DTYPE, NAMES, TimeSeriesWriter
+from robot_node.model import RobotParams, base_motion, robot_accel
+from robot_node.model import initial_state as robot_initial
+from workpiece_node.cutting import P_OMEGA, Cutter, commit_tips, cutting_force
+from workpiece_node.model import (
+    S_FC,
+    S_VT,
+    S_VW,
+    S_XT,
+    S_XW,
+    WorkpieceParams,
+    coupling_force,
+    taylor,
+    tool_accel,
+    workpiece_accel,
+)
+from workpiece_node.model import initial_state as workpiece_initial
+
+NCOLS = len(NAMES)
+
+
+@njit(cache=True)
+def record_row(out, row, t, rs, ws, p, fc, theta, kc, dc):
+    """One time-series row (column order of ``cosim.timeseries.COLUMNS``)."""
+    out[row, 0] = t
+    for ax in range(3):
+        base = p if ax == 0 else 0.0
+        out[row, 1 + ax] = rs[0, ax] - base
+        out[row, 4 + ax] = base
+        out[row, 7 + ax] = ws[S_XW, ax]
+        out[row, 10 + ax] = ws[S_XT, ax] - base
+        out[row, 13 + ax] = rs[1, ax]
+        out[row, 16 + ax] = fc[ax]
+        out[row, 19 + ax] = coupling_force(ws[S_XT, ax], ws[S_VT, ax], rs[0, ax], rs[1, ax], kc[ax], dc[ax])
+    out[row, 22] = theta % (2.0 * math.pi)
+    out[row, 23] = fc[3]
+
+
+@njit(cache=True)
+def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw, dw, cp, psi, lagcs, lags, tipx,
+                       tipy, offs, fc, out):
+    """Advance robot state ``rs`` (2x3) and workpiece state ``ws`` (5x3) n micro steps from sample
+    ``step``, writing one row per step to ``out``."""
+    for i in range(n):
+        t0 = (step + i) * dt
+        p0, pd0, _ = base_motion(t0, traj)
+        p1, pd1, _ = base_motion(t0 + dt, traj)
+        # cutting force at the end of the step, from the predicted relative position
+        cx = 0.0
+        cy = 0.0
+        for ax in range(2):
+            at0 = tool_accel(ws[S_XT, ax], ws[S_VT, ax], rs[0, ax], rs[1, ax], ws[S_FC, ax], mt[ax], kc[ax], dc[ax])
+            aw0 = workpiece_accel(ws[S_XW, ax], ws[S_VW, ax], ws[S_FC, ax], mw[ax], kw[ax], dw[ax])
+            rel = taylor(ws[S_XT, ax], ws[S_VT, ax], at0, dt) - taylor(ws[S_XW, ax], ws[S_VW, ax], aw0, dt)
+            if ax == 0:
+                cx = rel
+            else:
+                cy = rel
+        cutting_force(cx, cy, step + i, dt, cp, psi, lagcs, lags, tipx, tipy, offs, fc)
+        for ax in range(3):
+            b0 = p0 if ax == 0 else 0.0
+            bd0 = pd0 if ax == 0 else 0.0
+            b1 = p1 if ax == 0 else 0.0
+            bd1 = pd1 if ax == 0 else 0.0
+            xr, vr = rs[0, ax], rs[1, ax]
+            xt, vt = ws[S_XT, ax], ws[S_VT, ax]
+            xw, vw = ws[S_XW, ax], ws[S_VW, ax]
+            fc0 = ws[S_FC, ax]
+            fc1 = fc[ax]
+            f0 = coupling_force(xt, vt, xr, vr, kc[ax], dc[ax])
+            ar0 = robot_accel(xr, vr, b0, bd0, f0, mr[ax], kr[ax], dr[ax])
+            at0 = tool_accel(xt, vt, xr, vr, fc0, mt[ax], kc[ax], dc[ax])
+            xrp, vrp = predict(xr, vr, ar0, dt)
+            xtp, vtp = predict(xt, vt, at0, dt)
+            spring = kc[ax] * (xtp - xrp) + dc[ax] * (vtp - vrp)
+            link = effective_mass(0.0, dc[ax], kc[ax], dt)
+            a11 = effective_mass(mr[ax], dr[ax] + dc[ax], kr[ax] + kc[ax], dt)
+            a22 = effective_mass(mt[ax], dc[ax], kc[ax], dt)
+            r1 = kr[ax] * (b1 - xrp) + dr[ax] * (bd1 - vrp) + spring
+            r2 = fc1 - spring
+            det = a11 * a22 - link * link
+            ar1 = (a22 * r1 + link * r2) / det
+            at1 = (link * r1 + a11 * r2) / det
+            rs[0, ax], rs[1, ax] = correct(xrp, vrp, ar1, dt)
+            ws[S_XT, ax], ws[S_VT, ax] = correct(xtp, vtp, at1, dt)
+            aw0 = workpiece_accel(xw, vw, fc0, mw[ax], kw[ax], dw[ax])
+            xwp, vwp = predict(xw, vw, aw0, dt)
+            aw1 = (-kw[ax] * xwp - dw[ax] * vwp - fc1) / effective_mass(mw[ax], dw[ax], kw[ax], dt)
+            ws[S_XW, ax], ws[S_VW, ax] = correct(xwp, vwp, aw1, dt)
+            ws[S_FC, ax] = fc1
+        commit_tips(ws[S_XT, 0] - ws[S_XW, 0], ws[S_XT, 1] - ws[S_XW, 1], step + i, tipx, tipy, offs)
+        record_row(out, i, t0 + dt, rs, ws, p1, fc, cp[P_OMEGA] * (step + i + 1) * dt, kc, dc)
+
+
+@dataclass
+class MonoResult:
+    rows: int
+    wall_s: float
+    peaks: dict[str, float]
+
+
+class Monolithic:
+    """The reference run of one scenario, advanced in blocks so that output streams to disk."""
+
+    def __init__(self, sc: Scenario) -> None:
+        self.sc = sc
+        self.dt = sc.micro_step
+        self.robot = RobotParams.from_scenario(sc)
+        self.wp = WorkpieceParams.from_scenario(sc)
+        self.cutter = Cutter.from_scenario(sc, self.dt)
+        self.rs = robot_initial(self.robot)
+        self.ws = workpiece_initial(self.rs[0])
+        self.fc = np.zeros(4)
+        self.step = 0
+        self.cutter.prefill(0, self.ws[S_XT, 0] - self.ws[S_XW, 0], self.ws[S_XT, 1] - self.ws[S_XW, 1])
+
+    def initial_row(self) -> np.ndarray:
+        out = np.zeros((1, NCOLS))
+        p0, _, _ = base_motion(0.0, self.robot.trajectory)
+        record_row(out, 0, 0.0, self.rs, self.ws, p0, self.fc, 0.0, self.wp.tool_stiffness, self.wp.tool_damping)
+        return out
+
+    def advance(self, n: int, out: np.ndarray) -> None:
+        r, w, c = self.robot, self.wp, self.cutter
+        monolithic_advance(self.rs, self.ws, self.step, n, self.dt, r.mass, r.stiffness, r.damping, r.trajectory,
+                           *w.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs, self.fc, out)
+        self.step += n
+
+
+def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
+        progress: Callable[[int, int], None] | None = None) -> MonoResult:
+    """Run the whole scenario, streaming ``timeseries.npy`` into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mono = Monolithic(sc)
+    total = sc.n_steps
+    buf = np.zeros((chunk, NCOLS))
+    peaks = np.zeros(NCOLS)
+    start = time.perf_counter()
+    with TimeSeriesWriter(out_dir / "timeseries.npy", total + 1) as writer:
+        first = mono.initial_row()
+        writer.write(first)
+        np.maximum(peaks, np.abs(first[0]), out=peaks)
+        done = 0
+        while done < total:
+            n = min(chunk, total - done)
+            mono.advance(n, buf)
+            block = buf[:n]
+            writer.write(block)
+            np.maximum(peaks, np.abs(block).max(axis=0), out=peaks)
+            done += n
+            if progress is not None:
+                progress(done, total)
+    wall = time.perf_counter() - start
+    return MonoResult(total + 1, wall, {name: float(peaks[i]) for i, name in enumerate(NAMES) if name != "t_s"})
+
+
+__all__ = ["Monolithic", "run", "MonoResult", "record_row", "DTYPE", "BETA", "GAMMA"]

@@ -1,0 +1,47 @@
+"""A progress bar on stderr that appears only for runs that last more than a couple of seconds."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+
+class Progress:
+    def __init__(self, label: str, total: int, enabled: bool = True, delay_s: float = 2.0,
+                 stream: TextIO | None = None) -> None:
+        self.label = label
+        self.total = max(total, 1)
+        self.enabled = enabled
+        self.delay = delay_s
+        self.stream = stream or sys.stderr
+        self.start = time.perf_counter()
+        self.last = 0.0
+        self.shown = False
+        self.tty = self.stream.isatty()
+
+    def __call__(self, done: int, total: int | None = None) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        elapsed = now - self.start
+        # Without a terminal, one line every ten seconds at most, so logs stay short.
+        interval = 0.2 if self.tty else 10.0
+        if elapsed < self.delay or now - self.last < interval:
+            return
+        self.last = now
+        frac = done / (total or self.total)
+        eta = elapsed * (1 - frac) / frac if frac > 0 else 0.0
+        bar = "#" * int(30 * frac)
+        line = f"{self.label} [{bar:<30}] {100 * frac:5.1f}%  {elapsed:6.1f} s elapsed, {eta:6.1f} s left"
+        if self.tty:
+            self.stream.write("\r" + line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+        self.shown = True
+
+    def close(self) -> None:
+        if self.enabled and self.shown and self.tty:
+            self.stream.write("\n")
+            self.stream.flush()

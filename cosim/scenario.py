@@ -1,0 +1,309 @@
+"""Scenario files: TOML in the paper's units (the unit is in every key name), validated in full.
+
+A scenario is read once, checked against ``SPEC`` and the cross-field rules below, and kept as a
+plain nested dict of validated values in the file's units. Models convert their own sections to
+SI (``robot_node.model``, ``workpiece_node.model``), so the scenario file stays readable by people
+and the models stay free of file handling.
+
+Every violation raises :class:`ScenarioError` with one line naming the key, the value and what was
+expected; the CLI turns it into exit code 2.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+_REQUIRED = object()
+
+
+class ScenarioError(ValueError):
+    """A user mistake in a scenario file or an override: one line, exit code 2."""
+
+
+@dataclass(frozen=True)
+class Field:
+    """One scenario key: its type, the range it must lie in, and its default if optional."""
+
+    kind: str  # "float", "int", "str", "vec3" (3 floats), "floats" (list of floats)
+    check: str = "any"  # "positive", "nonneg", "fraction" (0 <= v < 1), "angle" (0 <= v < 90)
+    default: Any = _REQUIRED
+    choices: tuple[str, ...] = ()
+    doc: str = ""
+
+
+def _f(check: str = "positive", default: Any = _REQUIRED, doc: str = "") -> Field:
+    return Field("float", check, default, doc=doc)
+
+
+def _v3(check: str = "positive", doc: str = "") -> Field:
+    return Field("vec3", check, doc=doc)
+
+
+SCHEMES = ("jacobi", "gauss-seidel", "iterative")
+
+SPEC: dict[str, dict[str, Field]] = {
+    "scenario": {
+        "name": Field("str", doc="short identifier used in file names and reports"),
+        "description": Field("str", default="", doc="free text"),
+        "duration_s": _f(doc="simulated time"),
+        "micro_step_s": _f(doc="fixed integration step of every subsystem and of the monolithic reference"),
+    },
+    "robot": {
+        "mass_kg": _f(doc="robot point mass (half the tool mass is added to it)"),
+        "stiffness_N_mm": _v3(doc="Cartesian stiffness to the commanded base, x/y/z"),
+        "damping_ratio": _v3("fraction", doc="modal damping ratio per axis"),
+    },
+    "tool": {
+        "diameter_mm": _f(),
+        "flutes": Field("int", "positive"),
+        "pitch_deg": Field("floats", "positive", doc="angle from each flute to the next; sums to 360"),
+        "helix_deg": Field("float", "angle"),
+        "flute_length_mm": _f(),
+        "mass_kg": _f(doc="not in the paper; half goes to the robot, half to the tool tip"),
+        "stiffness_N_mm": _v3(),
+        "damping_ratio": _v3("fraction"),
+        "runout_offset_um": _f("nonneg", 0.0, doc="offset of the tool axis from the spindle axis"),
+        "runout_angle_deg": _f("any", 0.0, doc="direction of the offset, from flute 1, against rotation"),
+        "slices": Field("int", "positive", doc="axial slices (layers) over the axial depth of cut"),
+    },
+    "workpiece": {
+        "mass_kg": _f(),
+        "stiffness_N_mm": _v3(),
+        "damping_ratio": _v3("fraction"),
+        "length_mm": _f(doc="extent along the feed (x)"),
+        "width_mm": _f(doc="extent along y, from the face the tool engages"),
+        "material": Field("str", default="", doc="label only"),
+    },
+    "cutting": {
+        "spindle_speed_rpm": _f(),
+        "axial_depth_mm": _f(),
+        "radial_depth_mm": _f(),
+        "feed_per_tooth_mm": _f(),
+        "mode": Field("str", choices=("up", "down")),
+        "Ktc_MPa": _f("nonneg"),
+        "Krc_MPa": _f("nonneg"),
+        "Kac_MPa": _f("nonneg"),
+        "Kte_N_mm": _f("nonneg", 0.0),
+        "Kre_N_mm": _f("nonneg", 0.0),
+        "Kae_N_mm": _f("nonneg", 0.0),
+    },
+    "trajectory": {
+        "start_x_mm": _f("any", doc="commanded base x at rest, relative to the workpiece's entry face"),
+        "start_time_s": _f("nonneg", doc="time the base starts to move"),
+        "ramp_time_s": _f(doc="duration of each triangular-acceleration ramp"),
+        "cruise_time_s": _f("nonneg", doc="time at the feed speed between the two ramps"),
+    },
+    "cosim": {
+        "macro_step_s": _f(doc="communication step h"),
+        "scheme": Field("str", default="iterative", choices=SCHEMES),
+    },
+}
+
+
+@dataclass
+class Scenario:
+    """A validated scenario: ``data[section][key]`` in the file's units, plus where it came from."""
+
+    data: dict[str, dict[str, Any]]
+    source: str = "<memory>"
+    text: str = ""
+    overrides: list[str] = field(default_factory=list)
+
+    @property
+    def name(self) -> str:
+        return str(self.data["scenario"]["name"])
+
+    def __getitem__(self, section: str) -> dict[str, Any]:
+        return self.data[section]
+
+    @property
+    def micro_step(self) -> float:
+        return float(self.data["scenario"]["micro_step_s"])
+
+    @property
+    def duration(self) -> float:
+        return float(self.data["scenario"]["duration_s"])
+
+    @property
+    def n_steps(self) -> int:
+        """Number of micro steps in the run (duration is rounded to whole micro steps)."""
+        return int(round(self.duration / self.micro_step))
+
+    @property
+    def feed_speed(self) -> float:
+        """Nominal feed speed in m/s: f_z * N * rpm / 60."""
+        c = self.data["cutting"]
+        return c["feed_per_tooth_mm"] * 1e-3 * self.data["tool"]["flutes"] * c["spindle_speed_rpm"] / 60.0
+
+    def with_overrides(self, assignments: list[str]) -> Scenario:
+        data = copy.deepcopy(self.data)
+        for item in assignments:
+            apply_override(data, item)
+        return Scenario(validate(data, self.source), self.source, self.text, self.overrides + list(assignments))
+
+
+def _fmt(value: Any) -> str:
+    return repr(value) if isinstance(value, str) else str(value)
+
+
+def _bad(key: str, value: Any, expected: str) -> ScenarioError:
+    return ScenarioError(f"{key} = {_fmt(value)}: expected {expected}")
+
+
+def _number(key: str, value: Any, check: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _bad(key, value, "a number")
+    try:
+        v = float(value)
+    except OverflowError:
+        raise _bad(key, value, "a finite number") from None
+    if not math.isfinite(v):
+        raise _bad(key, value, "a finite number")
+    if check == "positive" and not v > 0:
+        raise _bad(key, value, "a positive number")
+    if check == "nonneg" and not v >= 0:
+        raise _bad(key, value, "a number >= 0")
+    if check == "fraction" and not 0 <= v < 1:
+        raise _bad(key, value, "a damping ratio in [0, 1)")
+    if check == "angle" and not 0 <= v < 90:
+        raise _bad(key, value, "an angle in [0, 90) degrees")
+    return v
+
+
+def _check_field(key: str, spec: Field, value: Any) -> Any:
+    if spec.kind == "str":
+        if not isinstance(value, str):
+            raise _bad(key, value, "a string")
+        if spec.choices and value not in spec.choices:
+            raise _bad(key, value, "one of " + ", ".join(repr(c) for c in spec.choices))
+        return value
+    if spec.kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise _bad(key, value, "an integer")
+        if spec.check == "positive" and value < 1:
+            raise _bad(key, value, "a positive integer")
+        return value
+    if spec.kind == "float":
+        return _number(key, value, spec.check)
+    if spec.kind in ("vec3", "floats"):
+        if not isinstance(value, list) or (spec.kind == "vec3" and len(value) != 3) or not value:
+            raise _bad(key, value, "a list of 3 numbers (x, y, z)" if spec.kind == "vec3" else "a list of numbers")
+        out = []
+        for i, item in enumerate(value):
+            out.append(_number(f"{key}[{i}]", item, spec.check))
+        return out
+    raise AssertionError(spec.kind)
+
+
+def validate(raw: dict[str, Any], source: str = "<memory>") -> dict[str, dict[str, Any]]:
+    """Check every section and key of ``raw``; return a new dict with defaults filled in."""
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"{source}: expected a TOML table at the top level")
+    for section in raw:
+        if section not in SPEC:
+            raise _bad(section, "[...]", "a known section (" + ", ".join(SPEC) + ")")
+    out: dict[str, dict[str, Any]] = {}
+    for section, fields in SPEC.items():
+        given = raw.get(section)
+        if given is None:
+            raise ScenarioError(f"[{section}]: missing section")
+        if not isinstance(given, dict):
+            raise _bad(section, given, "a table [" + section + "]")
+        for key in given:
+            if key not in fields:
+                raise _bad(f"{section}.{key}", given[key], "a known key of [" + section + "] (" + ", ".join(fields) + ")")
+        sec: dict[str, Any] = {}
+        for key, spec in fields.items():
+            full = f"{section}.{key}"
+            if key not in given:
+                if spec.default is _REQUIRED:
+                    raise ScenarioError(f"{full}: missing key ({spec.kind}{', ' + spec.doc if spec.doc else ''})")
+                sec[key] = spec.default
+                continue
+            sec[key] = _check_field(full, spec, given[key])
+        out[section] = sec
+    _cross_checks(out)
+    return out
+
+
+def _cross_checks(d: dict[str, dict[str, Any]]) -> None:
+    tool, cut, sc = d["tool"], d["cutting"], d["scenario"]
+    pitch = tool["pitch_deg"]
+    if len(pitch) != tool["flutes"]:
+        raise _bad("tool.pitch_deg", pitch, f"{tool['flutes']} angles, one per flute (tool.flutes)")
+    if abs(sum(pitch) - 360.0) > 1e-6:
+        raise _bad("tool.pitch_deg", pitch, "angles that sum to 360")
+    if cut["axial_depth_mm"] > tool["flute_length_mm"]:
+        raise _bad("cutting.axial_depth_mm", cut["axial_depth_mm"],
+                   f"at most the flute length tool.flute_length_mm = {tool['flute_length_mm']}")
+    if cut["radial_depth_mm"] > tool["diameter_mm"]:
+        raise _bad("cutting.radial_depth_mm", cut["radial_depth_mm"],
+                   f"at most the tool diameter tool.diameter_mm = {tool['diameter_mm']}")
+    if tool["runout_offset_um"] * 1e-3 >= tool["diameter_mm"] / 2:
+        raise _bad("tool.runout_offset_um", tool["runout_offset_um"], "an offset smaller than the tool radius")
+    micro = sc["micro_step_s"]
+    if sc["duration_s"] < micro:
+        raise _bad("scenario.duration_s", sc["duration_s"], f"at least one micro step ({micro} s)")
+    macro = d["cosim"]["macro_step_s"]
+    ratio = macro / micro
+    if not math.isfinite(ratio) or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
+        raise _bad("cosim.macro_step_s", macro, f"a whole multiple of scenario.micro_step_s = {micro}")
+
+
+def parse_text(text: str, source: str = "<memory>") -> Scenario:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    return Scenario(validate(raw, source), source, text)
+
+
+def load(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+    """Read, validate and apply ``--set`` overrides (which go through the same validation)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: scenario file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read scenario file ({exc})") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    for item in overrides or []:
+        apply_override(raw, item)
+    try:
+        data = validate(raw, str(p))
+    except ScenarioError as exc:
+        raise ScenarioError(f"{p}: {exc}") from None
+    return Scenario(data, str(p), text, list(overrides or []))
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value is a TOML value; a bare word that is not TOML is taken as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_override(raw: dict[str, Any], item: str) -> None:
+    key, sep, value = item.partition("=")
+    key = key.strip()
+    if not sep or "." not in key:
+        raise ScenarioError(f"--set {item!r}: expected section.key=value, e.g. robot.mass_kg=500")
+    section, _, name = key.partition(".")
+    if section not in SPEC:
+        raise _bad(section, "[...]", "a known section (" + ", ".join(SPEC) + ")")
+    if name not in SPEC[section]:
+        raise _bad(key, value.strip(), "a known key of [" + section + "] (" + ", ".join(SPEC[section]) + ")")
+    sec = raw.setdefault(section, {})
+    if not isinstance(sec, dict):
+        raise _bad(section, sec, "a table [" + section + "]")
+    sec[name] = parse_value(value.strip())
