@@ -65,6 +65,7 @@ def cmd_mono(args: argparse.Namespace) -> int:
         "rows": result.rows,
         "wall_time_s": round(result.wall_s, 4),
         "peak_abs": result.peaks,
+        "chip_search_misses": result.search_misses,
         "timeseries": "timeseries.npy",
     }
     _write_json(out / "summary.json", summary)

@@ -19,14 +19,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from cosim.jit import njit
 
+from cosim.jit import njit
 from cosim.newmark import BETA, GAMMA, correct, effective_mass, predict
 from cosim.scenario import Scenario
 from cosim.timeseries import DTYPE, NAMES, TimeSeriesWriter
 from robot_node.model import RobotParams, base_motion, robot_accel
 from robot_node.model import initial_state as robot_initial
-from workpiece_node.cutting import P_OMEGA, Cutter, commit_tips, cutting_force
+from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, Cutter, commit_tips, cutting_force
 from workpiece_node.model import (
     S_FC,
     S_VT,
@@ -63,9 +63,9 @@ def record_row(out, row, t, rs, ws, p, fc, theta, kc, dc):
 
 @njit(cache=True)
 def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw, dw, cp, psi, lagcs, lags, tipx,
-                       tipy, offs, fc, out):
+                       tipy, offs, fc, misses, out):
     """Advance robot state ``rs`` (2x3) and workpiece state ``ws`` (5x3) n micro steps from sample
-    ``step``, writing one row per step to ``out``."""
+    ``step``, writing one row per step to ``out``; ``misses[0]`` accumulates chip-search misses."""
     for i in range(n):
         t0 = (step + i) * dt
         p0, pd0, _ = base_motion(t0, traj)
@@ -82,6 +82,7 @@ def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw
             else:
                 cy = rel
         cutting_force(cx, cy, step + i, dt, cp, psi, lagcs, lags, tipx, tipy, offs, fc)
+        misses[0] += fc[4]
         for ax in range(3):
             b0 = p0 if ax == 0 else 0.0
             bd0 = pd0 if ax == 0 else 0.0
@@ -122,6 +123,7 @@ class MonoResult:
     rows: int
     wall_s: float
     peaks: dict[str, float]
+    search_misses: int
 
 
 class Monolithic:
@@ -135,7 +137,8 @@ class Monolithic:
         self.cutter = Cutter.from_scenario(sc, self.dt)
         self.rs = robot_initial(self.robot)
         self.ws = workpiece_initial(self.rs[0])
-        self.fc = np.zeros(4)
+        self.fc = np.zeros(FORCE_SIZE)
+        self.misses = np.zeros(1)
         self.step = 0
         self.cutter.prefill(0, self.ws[S_XT, 0] - self.ws[S_XW, 0], self.ws[S_XT, 1] - self.ws[S_XW, 1])
 
@@ -148,7 +151,7 @@ class Monolithic:
     def advance(self, n: int, out: np.ndarray) -> None:
         r, w, c = self.robot, self.wp, self.cutter
         monolithic_advance(self.rs, self.ws, self.step, n, self.dt, r.mass, r.stiffness, r.damping, r.trajectory,
-                           *w.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs, self.fc, out)
+                           *w.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs, self.fc, self.misses, out)
         self.step += n
 
 
@@ -177,7 +180,8 @@ def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
             if progress is not None:
                 progress(done, total)
     wall = time.perf_counter() - start
-    return MonoResult(total + 1, wall, {name: float(peaks[i]) for i, name in enumerate(NAMES) if name != "t_s"})
+    peak = {name: float(peaks[i]) for i, name in enumerate(NAMES) if name != "t_s"}
+    return MonoResult(total + 1, wall, peak, int(mono.misses[0]))
 
 
 __all__ = ["Monolithic", "run", "MonoResult", "record_row", "DTYPE", "BETA", "GAMMA"]

@@ -13,8 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from cosim.jit import njit
 
+from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
 
 # Layout of the trajectory vector.

@@ -26,6 +26,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from cosim.jit import njit
 
 # Layout of the float parameter vector handed to the kernels.
@@ -34,6 +35,7 @@ P_KTC, P_KRC, P_KAC, P_KTE, P_KRE, P_KAE = 6, 7, 8, 9, 10, 11
 P_BX0, P_BX1, P_BY0, P_BY1 = 12, 13, 14, 15
 N_PARAMS = 16
 
+FORCE_SIZE = 5  # Fx, Fy, Fz, torque, misses
 SEARCH_STEPS = 64  # how far (in samples) a crossing may lie from where the spindle angle puts it
 
 
@@ -92,7 +94,8 @@ class Cutter:
         for j in range(n):
             passes = []
             for k in range(n):
-                ang = (psi[j] - psi[k]) % (2 * math.pi)
+                # flute k stood where flute j stands now when the spindle was psi_k - psi_j back
+                ang = (psi[k] - psi[j]) % (2 * math.pi)
                 first = ang / (omega * dt) if ang > 1e-12 else rev
                 passes += [(int(round(back)), k) for back in (first, first + rev)]
             # most recent pass first: it usually bounds the material, so the search stops early
@@ -120,7 +123,7 @@ class Cutter:
 
     def force(self, step: int, cx: float, cy: float) -> tuple[float, float, float, float]:
         """Force on the tool at sample ``step + 1`` with the centre at (cx, cy); no commit."""
-        out = np.zeros(4)
+        out = np.zeros(FORCE_SIZE)
         cutting_force(cx, cy, step, self.dt, self.params, self.psi, self.lagcs, self.lags, self.tipx,
                       self.tipy, self.offs, out)
         return float(out[0]), float(out[1]), float(out[2]), float(out[3])
@@ -228,15 +231,18 @@ def _pass_radius(tipx, tipy, layer, k, m0, m_lo, m_hi, cx, cy, ux, uy):
 
 @njit(cache=True)
 def cutting_force(cx, cy, step, dt, p, psi, lagcs, lags, tipx, tipy, offs, out):
-    """Force on the tool [Fx, Fy, Fz, torque] at sample ``step + 1`` with the spindle axis at
-    (cx, cy) in the workpiece frame. Reads the trajectory up to sample ``step``; fills ``offs``
-    with the tip offsets so that :func:`commit_tips` can store this sample without recomputing."""
+    """Force on the tool [Fx, Fy, Fz, torque, misses] at sample ``step + 1`` with the spindle axis
+    at (cx, cy) in the workpiece frame. ``misses`` counts earlier passes whose crossing with a ray
+    was not found near where the spindle angle puts it (0 unless the tool moved wildly).
+    Reads the trajectory up to sample ``step``; fills ``offs`` with the tip offsets so that
+    :func:`commit_tips` can store this sample without recomputing."""
     theta = p[P_OMEGA] * (step + 1) * dt
     _tip_offsets(theta, p, psi, lagcs, offs)
     fx = 0.0
     fy = 0.0
     fz = 0.0
     torque = 0.0
+    misses = 0
     dz = p[P_DZ]
     ring = tipx.shape[2]
     n_layers = lagcs.shape[0]
@@ -263,7 +269,9 @@ def cutting_force(cx, cy, step, dt, p, psi, lagcs, lags, tipx, tipy, offs, out):
             for q in range(lags.shape[1]):
                 r = _pass_radius(tipx, tipy, layer, lags[j, q, 0], step + 1 - lags[j, q, 1], m_lo, m_hi,
                                  cx, cy, ux, uy)
-                if r > r_mat:
+                if r < 0.0:
+                    misses += 1
+                elif r > r_mat:
                     r_mat = r
                     if r_mat >= top:
                         break
@@ -282,6 +290,7 @@ def cutting_force(cx, cy, step, dt, p, psi, lagcs, lags, tipx, tipy, offs, out):
     out[1] = fy
     out[2] = fz
     out[3] = torque
+    out[4] = misses
 
 
 @njit(cache=True)

@@ -7,18 +7,18 @@ the tool had been moving at the feed all along, so a start inside the block is a
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
-from cosim.jit import njit
 
-from workpiece_node.cutting import P_OMEGA, Cutter, commit_tips, cutting_force
+from cosim.jit import njit
+from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, Cutter, commit_tips, cutting_force
 
 COLUMNS = ("t_s", "Fx_N", "Fy_N", "Fz_N", "spindle_angle_rad", "torque_N_m")
 
 
 @njit(cache=True)
-def rigid_cut(x0, y0, vx, step, n, dt, cp, psi, lagcs, lags, tipx, tipy, offs, fc, out):
+def rigid_cut(x0, y0, vx, step, n, dt, cp, psi, lagcs, lags, tipx, tipy, offs, fc, misses, out):
     """n samples from ``step``: the centre is at (x0 + vx t, y0) at t = (sample) dt."""
     for i in range(n):
         m = step + i
@@ -31,6 +31,7 @@ def rigid_cut(x0, y0, vx, step, n, dt, cp, psi, lagcs, lags, tipx, tipy, offs, f
         out[i, 3] = fc[2]
         out[i, 4] = (cp[P_OMEGA] * (m + 1) * dt) % (2.0 * math.pi)
         out[i, 5] = fc[3]
+        misses[0] += fc[4]
 
 
 @dataclass
@@ -39,6 +40,7 @@ class RigidCut:
     x0: float
     feed_speed: float
     step: int = 0
+    misses: np.ndarray = field(default_factory=lambda: np.zeros(1))
 
     @staticmethod
     def from_scenario(sc, start_x: float | None = None) -> RigidCut:
@@ -56,8 +58,8 @@ class RigidCut:
     def advance(self, n: int) -> np.ndarray:
         c = self.cutter
         out = np.empty((n, len(COLUMNS)))
-        fc = np.zeros(4)
+        fc = np.zeros(FORCE_SIZE)
         rigid_cut(self.x0, 0.0, self.feed_speed, self.step, n, c.dt, c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy,
-                  c.offs, fc, out)
+                  c.offs, fc, self.misses, out)
         self.step += n
         return out

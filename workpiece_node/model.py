@@ -21,8 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from cosim.jit import njit
 
+from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
 from robot_node.model import eval_poly
 from workpiece_node.cutting import Cutter, commit_tips, cutting_force
