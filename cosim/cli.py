@@ -7,13 +7,15 @@ lazily, inside the command that needs them.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import NoReturn
+
+import numpy as np
 
 from cosim import __version__
 from cosim.progress import Progress
@@ -89,18 +91,31 @@ def cmd_forces(args: argparse.Namespace) -> int:
     peaks = [0.0, 0.0, 0.0]
     path = Path(args.csv)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(COLUMNS)
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    schema = pa.schema([(name, pa.float64()) for name in COLUMNS])
+    path.write_text(",".join(COLUMNS) + "\n", encoding="utf-8")
+    options = pacsv.WriteOptions(include_header=False, quoting_style="none")
+    with open(path, "ab") as fh, pacsv.CSVWriter(fh, schema, write_options=options) as writer, \
+            ThreadPoolExecutor(1) as pool:
+        # The kernel releases the GIL: the next block is computed while the last one is written.
+        pending = None
         done = 0
         while done < total:
             block = cut.advance(min(65536, total - done))
-            w.writerows(block.tolist())
+            block[:, 0] = np.round(block[:, 0], 12)  # times as written by hand: 1e-05, not 1.0000000000000001e-05
+            table = pa.Table.from_arrays([pa.array(block[:, i]) for i in range(len(COLUMNS))], schema=schema)
+            if pending is not None:
+                pending.result()
+            pending = pool.submit(writer.write_table, table)
             for i in range(3):
                 sums[i] += float(block[:, 1 + i].sum())
                 peaks[i] = max(peaks[i], float(abs(block[:, 1 + i]).max()))
             done += len(block)
             progress(done, total)
+        if pending is not None:
+            pending.result()
     progress.close()
     wall = time.perf_counter() - t0
     mean = [s / total for s in sums]

@@ -17,7 +17,7 @@ from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, Cutter, commit_tips, cut
 COLUMNS = ("t_s", "Fx_N", "Fy_N", "Fz_N", "spindle_angle_rad", "torque_N_m")
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def rigid_cut(x0, y0, vx, step, n, dt, cp, psi, lagcs, lags, tipx, tipy, offs, fc, misses, out):
     """n samples from ``step``: the centre is at (x0 + vx t, y0) at t = (sample) dt."""
     for i in range(n):

@@ -1,0 +1,87 @@
+"""The participant interface: what a subsystem implements to be co-simulated.
+
+Call sequence (the master drives it; a participant never calls the master)::
+
+    p = Model.from_scenario(scenario)        # read its own sections, build its state at t = 0
+    p.inputs, p.outputs                      # declared ports: name, unit, size (fixed for the run)
+    p.initial_outputs(u0)                    # outputs at t = 0, given the inputs at t = 0 if it
+                                             # has direct feedthrough (else u0 may be None)
+    repeat for each macro step n (t = n h):
+        p.save()                             # once per macro step, before its first attempt
+        p.begin_step(step, n_micro, coeffs)  # start integrating from t to t + h ...
+        y = p.end_step()                     # ... and return the outputs at t + h
+        p.restore()                          # only to repeat the same macro step (iterations)
+        p.observe(row)                       # after the master accepted the step: values for
+                                             # the time-series columns this participant owns
+    p.close()
+
+Inputs over a step are a polynomial in normalised time ``s = (t - t_n) / h``:
+``coeffs[i, j]`` multiplies ``s**i`` for input component ``j`` (components in port order). The
+master builds it: held (one row), extrapolated (order 0, 1, 2) or interpolated (two rows).
+``begin_step``/``end_step`` are split so a master can start several participants before waiting
+for any (Jacobi); an in-process participant may do all its work in either.
+
+Failure contract: a participant that raises from any call is broken and the run is aborted;
+there is no recoverable error. Results must be deterministic: the same state and inputs give
+bit-identical outputs, which is what makes ``restore`` + repeat and remote == local testable.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Port:
+    name: str
+    unit: str
+    size: int
+
+
+def port_size(ports: tuple[Port, ...]) -> int:
+    return sum(p.size for p in ports)
+
+
+class Participant(ABC):
+    """Base class; see the module docstring for the call sequence and the failure contract."""
+
+    name: str = "participant"
+    inputs: tuple[Port, ...] = ()
+    outputs: tuple[Port, ...] = ()
+    columns: tuple[str, ...] = ()  # time-series columns filled by ``observe``
+    micro_step: float = 0.0
+
+    @abstractmethod
+    def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray: ...
+
+    @abstractmethod
+    def save(self) -> None: ...
+
+    @abstractmethod
+    def restore(self) -> None: ...
+
+    @abstractmethod
+    def begin_step(self, step: int, n_micro: int, coeffs: np.ndarray) -> None: ...
+
+    @abstractmethod
+    def end_step(self) -> np.ndarray: ...
+
+    def step(self, step: int, n_micro: int, coeffs: np.ndarray) -> np.ndarray:
+        self.begin_step(step, n_micro, coeffs)
+        return self.end_step()
+
+    def observe(self, out: np.ndarray) -> None:
+        """Write the values of ``columns`` (in that order) into ``out``."""
+        return None
+
+    def interface_work(self) -> float:
+        """Work [J] the coupling force did at the interface over the last step, as this
+        participant saw it (its own force or velocity, and the other side's as received)."""
+        return 0.0
+
+    def close(self) -> None:
+        """Release resources."""
+        return None
