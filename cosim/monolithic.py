@@ -53,7 +53,7 @@ def record_row(out, row, t, rs, ws, p, fc, theta, kc, dc):
         out[row, 1 + ax] = rs[0, ax] - base
         out[row, 4 + ax] = base
         out[row, 7 + ax] = ws[S_XW, ax]
-        out[row, 10 + ax] = ws[S_XT, ax] - base
+        out[row, 10 + ax] = ws[S_XT, ax] - rs[0, ax]
         out[row, 13 + ax] = rs[1, ax]
         out[row, 16 + ax] = fc[ax]
         out[row, 19 + ax] = coupling_force(ws[S_XT, ax], ws[S_VT, ax], rs[0, ax], rs[1, ax], kc[ax], dc[ax])

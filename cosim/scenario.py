@@ -29,8 +29,9 @@ class ScenarioError(ValueError):
 class Field:
     """One scenario key: its type, the range it must lie in, and its default if optional."""
 
-    kind: str  # "float", "int", "str", "vec3" (3 floats), "floats" (list of floats)
-    check: str = "any"  # "positive", "nonneg", "fraction" (0 <= v < 1), "angle" (0 <= v < 90)
+    kind: str  # "float", "int", "str", "bool", "vec3" (3 floats), "floats" (list of floats)
+    check: str = "any"  # "positive", "nonneg", "fraction" (0 <= v < 1), "angle" (0 <= v < 90),
+    # "relaxation" (0 < v <= 1), "order" (0, 1 or 2)
     default: Any = _REQUIRED
     choices: tuple[str, ...] = ()
     doc: str = ""
@@ -45,6 +46,7 @@ def _v3(check: str = "positive", doc: str = "") -> Field:
 
 
 SCHEMES = ("jacobi", "gauss-seidel", "iterative")
+ACCELERATIONS = ("none", "constant", "aitken", "iqn-ils")
 
 SPEC: dict[str, dict[str, Field]] = {
     "scenario": {
@@ -99,8 +101,20 @@ SPEC: dict[str, dict[str, Field]] = {
         "cruise_time_s": _f("nonneg", doc="time at the feed speed between the two ramps"),
     },
     "cosim": {
-        "macro_step_s": _f(doc="communication step h"),
+        "macro_step_s": _f(doc="communication step h, a whole multiple of the micro step"),
         "scheme": Field("str", default="iterative", choices=SCHEMES),
+        "first": Field("str", default="robot", choices=("robot", "workpiece"),
+                       doc="who steps first in gauss-seidel and iterative"),
+        "extrapolation": Field("int", "order", default=1, doc="order of the input extrapolation for whoever steps first"),
+        "acceleration": Field("str", default="none", choices=ACCELERATIONS, doc="iterative scheme only"),
+        "relaxation": _f("relaxation", 0.5, doc="constant relaxation factor; first factor of aitken and iqn-ils"),
+        "max_iterations": Field("int", "positive", default=20),
+        "strict": Field("bool", default=False, doc="true: not converging within max_iterations is an error"),
+        "iqn_reuse": Field("int", "nonneg", default=0, doc="time steps whose secant pairs iqn-ils keeps"),
+        "abs_tol_position_m": _f(default=1e-12),
+        "abs_tol_velocity_m_s": _f(default=1e-9),
+        "abs_tol_force_N": _f(default=1e-6),
+        "rel_tol": _f(default=1e-10),
     },
 }
 
@@ -133,6 +147,19 @@ class Scenario:
     def n_steps(self) -> int:
         """Number of micro steps in the run (duration is rounded to whole micro steps)."""
         return int(round(self.duration / self.micro_step))
+
+    @property
+    def macro_step(self) -> float:
+        return float(self.data["cosim"]["macro_step_s"])
+
+    @property
+    def micro_per_macro(self) -> int:
+        return int(round(self.macro_step / self.micro_step))
+
+    @property
+    def n_macro(self) -> int:
+        """Macro steps in the run (the duration is rounded down to whole macro steps)."""
+        return self.n_steps // self.micro_per_macro
 
     @property
     def feed_speed(self) -> float:
@@ -172,6 +199,8 @@ def _number(key: str, value: Any, check: str) -> float:
         raise _bad(key, value, "a damping ratio in [0, 1)")
     if check == "angle" and not 0 <= v < 90:
         raise _bad(key, value, "an angle in [0, 90) degrees")
+    if check == "relaxation" and not 0 < v <= 1:
+        raise _bad(key, value, "a relaxation factor in (0, 1]")
     return v
 
 
@@ -182,11 +211,19 @@ def _check_field(key: str, spec: Field, value: Any) -> Any:
         if spec.choices and value not in spec.choices:
             raise _bad(key, value, "one of " + ", ".join(repr(c) for c in spec.choices))
         return value
+    if spec.kind == "bool":
+        if not isinstance(value, bool):
+            raise _bad(key, value, "true or false")
+        return value
     if spec.kind == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise _bad(key, value, "an integer")
         if spec.check == "positive" and value < 1:
             raise _bad(key, value, "a positive integer")
+        if spec.check == "nonneg" and value < 0:
+            raise _bad(key, value, "an integer >= 0")
+        if spec.check == "order" and value not in (0, 1, 2):
+            raise _bad(key, value, "an extrapolation order of 0, 1 or 2")
         return value
     if spec.kind == "float":
         return _number(key, value, spec.check)

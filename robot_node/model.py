@@ -97,9 +97,11 @@ def eval_poly(coef, s, col):
 
 
 @njit(cache=True)
-def robot_advance(state, step, n, dt, m, k, d, traj, force_poly):
+def robot_advance(state, step, n, dt, m, k, d, traj, force_poly, work):
     """Advance ``state`` = [[x], [v]] (2x3) by n micro steps from sample ``step``; the coupling
-    force over the macro step is the polynomial ``force_poly`` (ncoef x 3) in s = (t - t0)/(n dt)."""
+    force over the macro step is the polynomial ``force_poly`` (ncoef x 3) in s = (t - t0)/(n dt).
+    ``work[0]`` receives the work of that force on the robot over the step (trapezoidal)."""
+    w = 0.0
     for i in range(n):
         t0 = (step + i) * dt
         s0 = i / n
@@ -113,11 +115,14 @@ def robot_advance(state, step, n, dt, m, k, d, traj, force_poly):
             bd1 = pd1 if ax == 0 else 0.0
             x = state[0, ax]
             v = state[1, ax]
-            a0 = robot_accel(x, v, b0, bd0, eval_poly(force_poly, s0, ax), m[ax], k[ax], d[ax])
-            xp, vp = predict(x, v, a0, dt)
+            f0 = eval_poly(force_poly, s0, ax)
             f1 = eval_poly(force_poly, s1, ax)
+            a0 = robot_accel(x, v, b0, bd0, f0, m[ax], k[ax], d[ax])
+            xp, vp = predict(x, v, a0, dt)
             a1 = (k[ax] * (b1 - xp) + d[ax] * (bd1 - vp) + f1) / effective_mass(m[ax], d[ax], k[ax], dt)
             state[0, ax], state[1, ax] = correct(xp, vp, a1, dt)
+            w += 0.5 * dt * (f0 * v + f1 * state[1, ax])
+    work[0] = w
 
 
 def initial_state(params: RobotParams) -> np.ndarray:

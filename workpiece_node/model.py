@@ -79,12 +79,13 @@ def taylor(x, v, a, dt):
 
 @njit(cache=True)
 def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs, lags, tipx, tipy, offs, u_poly,
-                      force_out, fc_buf):
+                      force_out, fc_buf, work):
     """Advance ``state`` (5x3, rows S_*) by n micro steps from sample ``step``; the robot's
     position and velocity over the macro step are ``u_poly`` (ncoef x 6: x_r then v_r, in
-    s = (t - t0)/(n dt)). Writes the coupling force at the end of the step to ``force_out``."""
-    xr1 = np.empty(3)
-    vr1 = np.empty(3)
+    s = (t - t0)/(n dt)). Writes the coupling force at the end of the step to ``force_out``, the
+    last cutting force to ``fc_buf`` and the work of the coupling force along the robot's velocity
+    as received (trapezoidal) to ``work[0]``."""
+    w = 0.0
     for i in range(n):
         s0 = i / n
         s1 = (i + 1) / n
@@ -104,14 +105,15 @@ def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs
         for ax in range(3):
             xr0 = eval_poly(u_poly, s0, ax)
             vr0 = eval_poly(u_poly, s0, 3 + ax)
-            xr1[ax] = eval_poly(u_poly, s1, ax)
-            vr1[ax] = eval_poly(u_poly, s1, 3 + ax)
+            xr1 = eval_poly(u_poly, s1, ax)
+            vr1 = eval_poly(u_poly, s1, 3 + ax)
             fc0 = state[S_FC, ax]
             fc1 = fc_buf[ax]
             xt, vt = state[S_XT, ax], state[S_VT, ax]
+            f0 = coupling_force(xt, vt, xr0, vr0, kc[ax], dc[ax])
             at0 = tool_accel(xt, vt, xr0, vr0, fc0, mt[ax], kc[ax], dc[ax])
             xp, vp = predict(xt, vt, at0, dt)
-            at1 = (kc[ax] * (xr1[ax] - xp) + dc[ax] * (vr1[ax] - vp) + fc1) / effective_mass(mt[ax], dc[ax], kc[ax], dt)
+            at1 = (kc[ax] * (xr1 - xp) + dc[ax] * (vr1 - vp) + fc1) / effective_mass(mt[ax], dc[ax], kc[ax], dt)
             state[S_XT, ax], state[S_VT, ax] = correct(xp, vp, at1, dt)
             xw, vw = state[S_XW, ax], state[S_VW, ax]
             aw0 = workpiece_accel(xw, vw, fc0, mw[ax], kw[ax], dw[ax])
@@ -119,9 +121,12 @@ def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs
             aw1 = (-kw[ax] * xp - dw[ax] * vp - fc1) / effective_mass(mw[ax], dw[ax], kw[ax], dt)
             state[S_XW, ax], state[S_VW, ax] = correct(xp, vp, aw1, dt)
             state[S_FC, ax] = fc1
+            f1 = coupling_force(state[S_XT, ax], state[S_VT, ax], xr1, vr1, kc[ax], dc[ax])
+            w += 0.5 * dt * (f0 * vr0 + f1 * vr1)
+            if i == n - 1:
+                force_out[ax] = f1
         commit_tips(state[S_XT, 0] - state[S_XW, 0], state[S_XT, 1] - state[S_XW, 1], step + i, tipx, tipy, offs)
-    for ax in range(3):
-        force_out[ax] = coupling_force(state[S_XT, ax], state[S_VT, ax], xr1[ax], vr1[ax], kc[ax], dc[ax])
+    work[0] = w
 
 
 def initial_state(robot_position: np.ndarray) -> np.ndarray:

@@ -1,0 +1,233 @@
+"""Master algorithms: how two participants are stepped through a macro step and coupled.
+
+Each algorithm drives participants only through :class:`cosim.participant.Participant`; it does
+not know whether they run in this process or behind Zenoh. The partition is the paper's: the
+robot's outputs are the workpiece's inputs and the other way round (checked port by port).
+
+- ``Jacobi``: both step at once, each with the other's outputs extrapolated over the step.
+- ``GaussSeidel``: the first steps with extrapolated inputs, the second with the first's fresh
+  outputs interpolated linearly over the step.
+- ``Iterative``: Gauss-Seidel repeated from restored states until two successive iterations
+  agree within per-signal tolerances (the paper's scheme), with optional acceleration.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from cosim.participant import Participant, Port, port_size
+from cosim.scenario import Scenario
+from master_node import acceleration
+
+
+class CouplingError(RuntimeError):
+    """The coupling cannot go on (ports that do not match, no convergence under ``strict``)."""
+
+
+class ConvergenceWarning(UserWarning):
+    pass
+
+
+@dataclass(frozen=True)
+class CouplingConfig:
+    scheme: str
+    first: str
+    extrapolation: int
+    acceleration: str
+    relaxation: float
+    max_iterations: int
+    strict: bool
+    iqn_reuse: int
+    abs_tol: dict[str, float]  # by port unit
+    rel_tol: float
+    n_micro: int
+
+    @staticmethod
+    def from_scenario(sc: Scenario) -> CouplingConfig:
+        c = sc["cosim"]
+        return CouplingConfig(
+            scheme=c["scheme"], first=c["first"], extrapolation=c["extrapolation"], acceleration=c["acceleration"],
+            relaxation=c["relaxation"], max_iterations=c["max_iterations"], strict=c["strict"],
+            iqn_reuse=c["iqn_reuse"],
+            abs_tol={"m": c["abs_tol_position_m"], "m/s": c["abs_tol_velocity_m_s"], "N": c["abs_tol_force_N"]},
+            rel_tol=c["rel_tol"], n_micro=sc.micro_per_macro,
+        )
+
+
+@dataclass
+class StepStats:
+    iterations: int
+    residual: np.ndarray  # per output port of (first, second): max |change| / tolerance; <= 1 is converged
+    converged: bool
+
+
+def extrapolation_coeffs(history: deque[np.ndarray], order: int) -> np.ndarray:
+    """Polynomial in s = (t - t_n)/h through the last ``order + 1`` macro-point values (newest
+    first in ``history``); lower order while the history is short."""
+    order = min(order, len(history) - 1)
+    y0 = history[0]
+    c = np.empty((order + 1, y0.shape[0]))
+    c[0] = y0
+    if order == 1:
+        np.subtract(y0, history[1], out=c[1])
+    elif order == 2:
+        y1, y2 = history[1], history[2]
+        c[1] = 1.5 * y0 - 2.0 * y1 + 0.5 * y2
+        c[2] = 0.5 * y0 - y1 + 0.5 * y2
+    return c
+
+
+def interpolation_coeffs(y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
+    c = np.empty((2, y0.shape[0]))
+    c[0] = y0
+    np.subtract(y1, y0, out=c[1])
+    return c
+
+
+def _check_ports(a: Participant, b: Participant) -> None:
+    def desc(ports: tuple[Port, ...]) -> str:
+        return ", ".join(f"{p.name}[{p.size}] {p.unit}" for p in ports)
+
+    for src, dst in ((a, b), (b, a)):
+        if src.outputs != dst.inputs:
+            raise CouplingError(f"{src.name} outputs ({desc(src.outputs)}) do not match {dst.name} inputs "
+                                f"({desc(dst.inputs)})")
+        if src.micro_step != dst.micro_step:
+            raise CouplingError(f"{src.name} micro step {src.micro_step} differs from {dst.name} {dst.micro_step}")
+
+
+class Master:
+    """Base: owns simulated time (``step``, in micro steps) and the output histories."""
+
+    def __init__(self, robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> None:
+        _check_ports(robot, workpiece)
+        self.cfg = cfg
+        self.robot = robot
+        self.workpiece = workpiece
+        self.first, self.second = (robot, workpiece) if cfg.first == "robot" else (workpiece, robot)
+        self.step = 0
+        self.history: dict[str, deque[np.ndarray]] = {robot.name: deque(maxlen=3), workpiece.name: deque(maxlen=3)}
+        self.tolerance = {p.name: self._tol_vector(p) for p in (robot, workpiece)}
+        self.not_converged = 0
+
+    def _tol_vector(self, p: Participant) -> np.ndarray:
+        return np.concatenate([np.full(port.size, self.cfg.abs_tol[port.unit]) for port in p.outputs])
+
+    def initialize(self) -> None:
+        y_r = self.robot.initial_outputs(None)
+        y_w = self.workpiece.initial_outputs(y_r)
+        self.history[self.robot.name].appendleft(y_r)
+        self.history[self.workpiece.name].appendleft(y_w)
+
+    def latest(self, p: Participant) -> np.ndarray:
+        return self.history[p.name][0]
+
+    def _accept(self, outputs: dict[str, np.ndarray]) -> None:
+        for name, y in outputs.items():
+            self.history[name].appendleft(y)
+        self.step += self.cfg.n_micro
+
+    def _inputs_extrapolated(self, p: Participant) -> np.ndarray:
+        other = self.workpiece if p is self.robot else self.robot
+        return extrapolation_coeffs(self.history[other.name], self.cfg.extrapolation)
+
+    def _signal_residual(self, p: Participant, change: np.ndarray, value: np.ndarray) -> np.ndarray:
+        """Per output port of p: max over components of |change| / (abs_tol + rel_tol |value|)."""
+        ratio = np.abs(change) / (self.tolerance[p.name] + self.cfg.rel_tol * np.abs(value))
+        out = np.empty(len(p.outputs))
+        start = 0
+        for i, port in enumerate(p.outputs):
+            out[i] = ratio[start:start + port.size].max()
+            start += port.size
+        return out
+
+    def advance(self) -> StepStats:
+        raise NotImplementedError
+
+
+class Jacobi(Master):
+    def advance(self) -> StepStats:
+        n = self.cfg.n_micro
+        c_r = self._inputs_extrapolated(self.robot)
+        c_w = self._inputs_extrapolated(self.workpiece)
+        self.robot.begin_step(self.step, n, c_r)
+        self.workpiece.begin_step(self.step, n, c_w)
+        y_r = self.robot.end_step()
+        y_w = self.workpiece.end_step()
+        self._accept({self.robot.name: y_r, self.workpiece.name: y_w})
+        return StepStats(1, np.zeros(len(self.robot.outputs) + len(self.workpiece.outputs)), True)
+
+
+class GaussSeidel(Master):
+    def advance(self) -> StepStats:
+        n = self.cfg.n_micro
+        y1 = self.first.step(self.step, n, self._inputs_extrapolated(self.first))
+        y2 = self.second.step(self.step, n, interpolation_coeffs(self.latest(self.first), y1))
+        self._accept({self.first.name: y1, self.second.name: y2})
+        return StepStats(1, np.zeros(len(self.first.outputs) + len(self.second.outputs)), True)
+
+
+class Iterative(Master):
+    """Repeat the Gauss-Seidel step from restored states until the input of the first participant
+    (x, the second's output at t + h) and the first's own outputs both stop changing."""
+
+    def __init__(self, robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> None:
+        super().__init__(robot, workpiece, cfg)
+        scale = self.tolerance[self.second.name]
+        self.acc = acceleration.make(cfg.acceleration, scale, cfg.relaxation, cfg.iqn_reuse)
+
+    def advance(self) -> StepStats:
+        cfg = self.cfg
+        n = cfg.n_micro
+        first, second = self.first, self.second
+        first.save()
+        second.save()
+        self.acc.start_step()
+        coeffs = self._inputs_extrapolated(first)
+        x = coeffs.sum(axis=0)  # the first's input at s = 1
+        start_second = self.latest(second)
+        start_first = self.latest(first)
+        y1_prev: np.ndarray | None = None
+        residual = np.full(len(first.outputs) + len(second.outputs), np.inf)
+        converged = False
+        k = 0
+        while True:
+            y1 = first.step(self.step, n, coeffs)
+            y2 = second.step(self.step, n, interpolation_coeffs(start_first, y1))
+            k += 1
+            res_x = self._signal_residual(second, y2 - x, y2)
+            res_y = (self._signal_residual(first, y1 - y1_prev, y1) if y1_prev is not None
+                     else np.zeros(len(first.outputs)))
+            residual = np.concatenate([res_y, res_x])
+            if residual.max() <= 1.0:
+                converged = True
+                break
+            if k >= cfg.max_iterations:
+                break
+            x = self.acc.update(x, y2)
+            y1_prev = y1
+            first.restore()
+            second.restore()
+            coeffs = interpolation_coeffs(start_second, x)
+        if not converged:
+            self.not_converged += 1
+            msg = (f"macro step at t = {self.step * first.micro_step:.6g} s not converged after {k} iterations "
+                   f"(residual / tolerance = {residual.max():.3g})")
+            if cfg.strict:
+                raise CouplingError(msg)
+            warnings.warn(msg, ConvergenceWarning, stacklevel=2)
+        self._accept({first.name: y1, second.name: y2})
+        return StepStats(k, residual, converged)
+
+
+def make(robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> Master:
+    cls = {"jacobi": Jacobi, "gauss-seidel": GaussSeidel, "iterative": Iterative}[cfg.scheme]
+    return cls(robot, workpiece, cfg)
+
+
+__all__ = ["CouplingConfig", "Master", "Jacobi", "GaussSeidel", "Iterative", "StepStats", "make", "port_size",
+           "extrapolation_coeffs", "interpolation_coeffs", "CouplingError", "ConvergenceWarning"]
