@@ -46,13 +46,19 @@ def _write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
 
 
+def _run_dir(out: Path, sc: Scenario) -> None:
+    """A run directory records what ran: the file as given and the validated values used."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.toml").write_text(sc.text, encoding="utf-8")
+    _write_json(out / "scenario.json", sc.data)
+
+
 def cmd_mono(args: argparse.Namespace) -> int:
     sc = _scenario(args)
     from cosim import monolithic
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "scenario.toml").write_text(sc.text, encoding="utf-8")
+    _run_dir(out, sc)
     progress = Progress("mono", sc.n_steps, enabled=not args.quiet)
     result = monolithic.run(sc, out, progress=progress)
     progress.close()
@@ -128,6 +134,70 @@ def cmd_forces(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    extra = [f"cosim.{key}={value}" for key, value in (("scheme", args.scheme), ("macro_step_s", args.h),
+                                                       ("extrapolation", args.extrapolation),
+                                                       ("acceleration", args.acceleration)) if value is not None]
+    sc = load(args.scenario, args.set + extra)
+    from master_node import harness
+
+    out = Path(args.out)
+    _run_dir(out, sc)
+    progress = Progress("run", sc.n_macro, enabled=not args.quiet)
+    from master_node.algorithms import CouplingError
+
+    try:
+        result = harness.run(sc, out, progress=progress)
+    except CouplingError as exc:
+        progress.close()
+        print(f"error: {exc} (steps computed so far are in {out}/timeseries.npy)", file=sys.stderr)
+        return 1
+    progress.close()
+    c = sc["cosim"]
+    summary = {
+        "kind": "cosim-inprocess",
+        "scenario": sc.name,
+        "scenario_file": sc.source,
+        "overrides": sc.overrides,
+        "version": __version__,
+        "scheme": c["scheme"],
+        "first": c["first"],
+        "extrapolation": c["extrapolation"],
+        "acceleration": c["acceleration"],
+        "micro_step_s": sc.micro_step,
+        "macro_step_s": sc.macro_step,
+        "duration_s": sc.duration,
+        "rows": result.macro_steps + 1,
+        "wall_time_s": round(result.wall_s, 4),
+        "mean_iterations": result.mean_iterations,
+        "max_iterations": result.max_iterations,
+        "not_converged_steps": result.not_converged,
+        "energy_residual_J": result.energy_residual_J,
+        "timeseries": "timeseries.npy",
+        "iterations": "iterations.npy",
+    }
+    _write_json(out / "summary.json", summary)
+    print(f"run: {result.macro_steps} macro steps of {sc.macro_step:g} s ({c['scheme']}) in {result.wall_s:.2f} s "
+          f"wall, {result.mean_iterations:.2f} iterations per step -> {out}/timeseries.npy")
+    if result.not_converged:
+        print(f"warning: {result.not_converged} macro steps did not converge within "
+              f"cosim.max_iterations = {c['max_iterations']}", file=sys.stderr)
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from cosim import metrics
+
+    try:
+        result = metrics.compare(args.run, args.reference)
+    except metrics.CompareError as exc:
+        raise UserError(str(exc)) from None
+    print(metrics.markdown(result))
+    path = Path(args.json) if args.json else Path(args.run) / "compare.json"
+    _write_json(path, result)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cosim", description="Co-simulation of robotic milling (robot + workpiece over Zenoh).")
     p.add_argument("--version", action="version", version=f"cosim {__version__}")
@@ -145,6 +215,21 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--start-x-mm", type=float, default=None,
                    help="tool centre x at t = 0 (default: mid-block, steady cut; negative: before the entry face)")
     f.set_defaults(func=cmd_forces)
+
+    r = sub.add_parser("run", help="in-process co-simulation (robot and workpiece participants, one master)")
+    _add_scenario(r)
+    r.add_argument("--out", required=True, help="output directory (timeseries.npy, iterations.npy, summary.json)")
+    r.add_argument("--scheme", help="jacobi, gauss-seidel or iterative (cosim.scheme)")
+    r.add_argument("--h", help="macro step in s, a whole multiple of the micro step (cosim.macro_step_s)")
+    r.add_argument("--extrapolation", help="0, 1 or 2 (cosim.extrapolation)")
+    r.add_argument("--acceleration", help="none, constant, aitken or iqn-ils (cosim.acceleration)")
+    r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("compare", help="accuracy of a run against a reference (eqs. 1-3, energy residual)")
+    c.add_argument("run", help="run directory (the co-simulation)")
+    c.add_argument("reference", help="reference run directory (usually cosim mono)")
+    c.add_argument("--json", help="where to write the JSON (default RUN/compare.json)")
+    c.set_defaults(func=cmd_compare)
     return p
 
 

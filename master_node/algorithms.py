@@ -128,6 +128,9 @@ class Master:
 
     def _accept(self, outputs: dict[str, np.ndarray]) -> None:
         for name, y in outputs.items():
+            if not np.all(np.isfinite(y)):
+                raise CouplingError(f"diverged: {name} outputs are not finite at t = "
+                                    f"{(self.step + self.cfg.n_micro) * self.robot.micro_step:.6g} s")
             self.history[name].appendleft(y)
         self.step += self.cfg.n_micro
 
@@ -207,6 +210,8 @@ class Iterative(Master):
                 converged = True
                 break
             if k >= cfg.max_iterations:
+                break
+            if not np.all(np.isfinite(residual)):
                 break
             x = self.acc.update(x, y2)
             y1_prev = y1

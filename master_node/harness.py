@@ -89,7 +89,13 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
         while done < total:
             n = min(chunk, total - done)
             for i in range(n):
-                stats = master.advance()
+                try:
+                    stats = master.advance()
+                except algorithms.CouplingError:
+                    # keep every step computed so far on disk, then let the caller report it
+                    ts.write(rows[:i])
+                    itw.write(its[:i])
+                    raise
                 t = (done + i + 1) * h
                 fill(i, t)
                 w_r = robot.interface_work()

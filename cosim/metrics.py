@@ -1,0 +1,131 @@
+"""Accuracy indicators of a co-simulation against a reference run (paper, eqs. 1-3) and the
+interface energy residual the paper left out.
+
+- eq. 1, per dof k: ``e_k(t) = q_k^CS(t) - q_k^ref(t)``; reported as its maximum |e_k|;
+- eq. 2, mean total error: ``sum_t sum_k e_k(t) / N_inc`` (signed, as the paper defines it), and
+  beside it the absolute variant ``sum_t sum_k |e_k(t)| / N_inc``;
+- eq. 3, ``RMSE_k = sqrt(sum_t e_k(t)^2 / N_inc)``;
+- energy residual: sum over the macro steps of (work of the coupling force on the robot) minus
+  (work of the coupling force along the robot's motion as the workpiece side saw it); zero for a
+  monolithic run, where both sides see the same force and velocity.
+
+The sums run over the N_inc = (t_f - t_0) / h instants t_0 + h ... t_f of the coarser run; the
+finer run is sampled there, which requires its grid to contain the coarser one exactly.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cosim import timeseries
+
+
+class CompareError(ValueError):
+    """Two runs that cannot be compared: one line, exit code 2."""
+
+
+PHYSICS_SECTIONS = ("robot", "tool", "workpiece", "cutting", "trajectory")
+
+
+@dataclass
+class Run:
+    path: Path
+    summary: dict[str, Any]
+    scenario: dict[str, Any]
+    series: np.ndarray
+
+    @staticmethod
+    def open(path: str | Path) -> Run:
+        p = Path(path)
+        try:
+            summary = json.loads((p / "summary.json").read_text())
+            scenario = json.loads((p / "scenario.json").read_text())
+            series = timeseries.read(p)
+        except FileNotFoundError as exc:
+            raise CompareError(f"{p}: not a run directory (missing {Path(exc.filename).name})") from None
+        return Run(p, summary, scenario, series)
+
+    @property
+    def step(self) -> float:
+        t = self.series["t_s"]
+        return float(t[1] - t[0]) if len(t) > 1 else 0.0
+
+
+def _aligned(a: Run, b: Run) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of a and b at the instants of the coarser grid."""
+    ta, tb = a.series["t_s"], b.series["t_s"]
+    coarse, fine = (a, b) if a.step >= b.step else (b, a)
+    ratio = coarse.step / fine.step if fine.step > 0 else 0.0
+    k = int(round(ratio))
+    tc, tf = coarse.series["t_s"], fine.series["t_s"]
+    if k < 1 or abs(ratio - k) > 1e-9 * ratio or len(tf) < (len(tc) - 1) * k + 1 or \
+            not np.allclose(tf[: (len(tc) - 1) * k + 1 : k], tc, rtol=0, atol=1e-9 * max(coarse.step, 1e-300)):
+        raise CompareError(f"time grids do not match: {a.path} has {len(ta)} rows every {a.step:g} s, "
+                           f"{b.path} has {len(tb)} rows every {b.step:g} s (expected one grid inside the other)")
+    rows_f = fine.series[: (len(tc) - 1) * k + 1 : k]
+    return (coarse.series, rows_f) if coarse is a else (rows_f, coarse.series)
+
+
+def _check_scenarios(a: Run, b: Run) -> None:
+    for section in PHYSICS_SECTIONS + ("scenario",):
+        sa, sb = dict(a.scenario.get(section, {})), dict(b.scenario.get(section, {}))
+        if section == "scenario":
+            for key in ("name", "description"):
+                sa.pop(key, None)
+                sb.pop(key, None)
+        if sa != sb:
+            keys = sorted(k for k in set(sa) | set(sb) if sa.get(k) != sb.get(k))
+            key = keys[0]
+            raise CompareError(f"scenarios differ: {section}.{key} = {sa.get(key)!r} in {a.path}, "
+                               f"{sb.get(key)!r} in {b.path}")
+
+
+def compare(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
+    """Indicators of run A (co-simulation) against run B (reference)."""
+    a, b = Run.open(run_a), Run.open(run_b)
+    _check_scenarios(a, b)
+    ra, rb = _aligned(a, b)
+    err = np.stack([ra[q] - rb[q] for q in timeseries.DOFS])[:, 1:]  # N_inc instants after t_0
+    n_inc = err.shape[1]
+    result: dict[str, Any] = {
+        "run": str(a.path),
+        "reference": str(b.path),
+        "macro_step_s": a.summary.get("macro_step_s", a.step),
+        "scheme": a.summary.get("scheme", a.summary.get("kind")),
+        "n_inc": n_inc,
+        "rmse_m": {q: float(np.sqrt(np.mean(e * e))) for q, e in zip(timeseries.DOFS, err, strict=True)},
+        "max_abs_error_m": {q: float(np.abs(e).max()) for q, e in zip(timeseries.DOFS, err, strict=True)},
+        "mean_total_error_m": float(err.sum() / n_inc),
+        "mean_total_abs_error_m": float(np.abs(err).sum() / n_inc),
+        "energy_residual_J": float(a.summary.get("energy_residual_J", 0.0)) - float(b.summary.get("energy_residual_J", 0.0)),
+        "mean_iterations": a.summary.get("mean_iterations"),
+    }
+    return result
+
+
+def markdown(result: dict[str, Any]) -> str:
+    lines = [
+        f"Run `{result['run']}` against `{result['reference']}` ({result['n_inc']} instants, "
+        f"h = {result['macro_step_s']:g} s, scheme {result['scheme']})",
+        "",
+        "| dof | RMSE (eq. 3) [m] | max abs error (eq. 1) [m] |",
+        "|---|---|---|",
+    ]
+    for q in timeseries.DOFS:
+        lines.append(f"| {q[:-2]} | {result['rmse_m'][q]:.3e} | {result['max_abs_error_m'][q]:.3e} |")
+    lines += [
+        "",
+        "| indicator | value |",
+        "|---|---|",
+        f"| mean total error, signed (eq. 2) [m] | {result['mean_total_error_m']:.3e} |",
+        f"| mean total error, absolute [m] | {result['mean_total_abs_error_m']:.3e} |",
+        f"| interface energy residual [J] | {result['energy_residual_J']:.3e} |",
+    ]
+    if result.get("mean_iterations") is not None:
+        lines.append(f"| mean iterations per macro step | {result['mean_iterations']:.3f} |")
+    return "\n".join(lines)
