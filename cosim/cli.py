@@ -7,7 +7,6 @@ lazily, inside the command that needs them.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -19,6 +18,7 @@ import numpy as np
 
 from cosim import __version__
 from cosim.progress import Progress
+from cosim.rundir import write_json, write_run_dir
 from cosim.scenario import Scenario, ScenarioError, load
 
 
@@ -42,23 +42,12 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _write_json(path: Path, data: dict) -> None:
-    path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-
-
-def _run_dir(out: Path, sc: Scenario) -> None:
-    """A run directory records what ran: the file as given and the validated values used."""
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "scenario.toml").write_text(sc.text, encoding="utf-8")
-    _write_json(out / "scenario.json", sc.data)
-
-
 def cmd_mono(args: argparse.Namespace) -> int:
     sc = _scenario(args)
     from cosim import monolithic
 
     out = Path(args.out)
-    _run_dir(out, sc)
+    write_run_dir(out, sc)
     progress = Progress("mono", sc.n_steps, enabled=not args.quiet)
     result = monolithic.run(sc, out, progress=progress)
     progress.close()
@@ -76,7 +65,7 @@ def cmd_mono(args: argparse.Namespace) -> int:
         "chip_search_misses": result.search_misses,
         "timeseries": "timeseries.npy",
     }
-    _write_json(out / "summary.json", summary)
+    write_json(out / "summary.json", summary)
     print(f"mono: {sc.n_steps} steps of {sc.micro_step:g} s in {result.wall_s:.2f} s wall -> {out}/timeseries.npy")
     return 0
 
@@ -142,7 +131,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from master_node import harness
 
     out = Path(args.out)
-    _run_dir(out, sc)
+    write_run_dir(out, sc)
     progress = Progress("run", sc.n_macro, enabled=not args.quiet)
     from master_node.algorithms import CouplingError
 
@@ -154,29 +143,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 1
     progress.close()
     c = sc["cosim"]
-    summary = {
-        "kind": "cosim-inprocess",
-        "scenario": sc.name,
-        "scenario_file": sc.source,
-        "overrides": sc.overrides,
-        "version": __version__,
-        "scheme": c["scheme"],
-        "first": c["first"],
-        "extrapolation": c["extrapolation"],
-        "acceleration": c["acceleration"],
-        "micro_step_s": sc.micro_step,
-        "macro_step_s": sc.macro_step,
-        "duration_s": sc.duration,
-        "rows": result.macro_steps + 1,
-        "wall_time_s": round(result.wall_s, 4),
-        "mean_iterations": result.mean_iterations,
-        "max_iterations": result.max_iterations,
-        "not_converged_steps": result.not_converged,
-        "energy_residual_J": result.energy_residual_J,
-        "timeseries": "timeseries.npy",
-        "iterations": "iterations.npy",
-    }
-    _write_json(out / "summary.json", summary)
+    write_json(out / "summary.json", harness.summary(sc, result, "cosim-inprocess"))
     print(f"run: {result.macro_steps} macro steps of {sc.macro_step:g} s ({c['scheme']}) in {result.wall_s:.2f} s "
           f"wall, {result.mean_iterations:.2f} iterations per step -> {out}/timeseries.npy")
     if result.not_converged:
@@ -194,7 +161,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     print(metrics.markdown(result))
     path = Path(args.json) if args.json else Path(args.run) / "compare.json"
-    _write_json(path, result)
+    write_json(path, result)
     return 0
 
 

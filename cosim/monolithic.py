@@ -69,7 +69,7 @@ def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw
     for i in range(n):
         t0 = (step + i) * dt
         p0, pd0, _ = base_motion(t0, traj)
-        p1, pd1, _ = base_motion(t0 + dt, traj)
+        p1, pd1, _ = base_motion((step + i + 1) * dt, traj)
         # cutting force at the end of the step, from the predicted relative position
         cx = 0.0
         cy = 0.0
@@ -115,7 +115,7 @@ def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw
             ws[S_XW, ax], ws[S_VW, ax] = correct(xwp, vwp, aw1, dt)
             ws[S_FC, ax] = fc1
         commit_tips(ws[S_XT, 0] - ws[S_XW, 0], ws[S_XT, 1] - ws[S_XW, 1], step + i, tipx, tipy, offs)
-        record_row(out, i, t0 + dt, rs, ws, p1, fc, cp[P_OMEGA] * (step + i + 1) * dt, kc, dc)
+        record_row(out, i, (step + i + 1) * dt, rs, ws, p1, fc, cp[P_OMEGA] * (step + i + 1) * dt, kc, dc)
 
 
 @dataclass

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cosim import __version__
 from cosim.participant import Participant
 from cosim.scenario import Scenario
 from cosim.timeseries import INDEX, NAMES, TimeSeriesWriter
@@ -46,6 +47,32 @@ class RunResult:
     energy_residual_J: float
 
 
+def summary(sc: Scenario, result: RunResult, kind: str) -> dict:
+    c = sc["cosim"]
+    return {
+        "kind": kind,
+        "scenario": sc.name,
+        "scenario_file": sc.source,
+        "overrides": sc.overrides,
+        "version": __version__,
+        "scheme": c["scheme"],
+        "first": c["first"],
+        "extrapolation": c["extrapolation"],
+        "acceleration": c["acceleration"],
+        "micro_step_s": sc.micro_step,
+        "macro_step_s": sc.macro_step,
+        "duration_s": sc.duration,
+        "rows": result.macro_steps + 1,
+        "wall_time_s": round(result.wall_s, 4),
+        "mean_iterations": result.mean_iterations,
+        "max_iterations": result.max_iterations,
+        "not_converged_steps": result.not_converged,
+        "energy_residual_J": result.energy_residual_J,
+        "timeseries": "timeseries.npy",
+        "iterations": "iterations.npy",
+    }
+
+
 def iteration_dtype(master: algorithms.Master) -> np.dtype:
     fields = [("t_s", "<f8"), ("iterations", "<f8"), ("converged", "<f8")]
     for p in (master.first, master.second):
@@ -61,7 +88,6 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
     robot, workpiece = participants or (load_participant("robot", sc), load_participant("workpiece", sc))
     master = algorithms.make(robot, workpiece, algorithms.CouplingConfig.from_scenario(sc))
     master.initialize()
-    h = sc.macro_step
     total = sc.n_macro
     it_dtype = iteration_dtype(master)
     cols = {p.name: np.array([INDEX[c] for c in p.columns]) for p in (robot, workpiece)}
@@ -96,7 +122,7 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
                     ts.write(rows[:i])
                     itw.write(its[:i])
                     raise
-                t = (done + i + 1) * h
+                t = master.step * robot.micro_step
                 fill(i, t)
                 w_r = robot.interface_work()
                 w_w = workpiece.interface_work()

@@ -107,7 +107,7 @@ def robot_advance(state, step, n, dt, m, k, d, traj, force_poly, work):
         s0 = i / n
         s1 = (i + 1) / n
         p0, pd0, _ = base_motion(t0, traj)
-        p1, pd1, _ = base_motion(t0 + dt, traj)
+        p1, pd1, _ = base_motion((step + i + 1) * dt, traj)
         for ax in range(3):
             b0 = p0 if ax == 0 else 0.0
             bd0 = pd0 if ax == 0 else 0.0

@@ -1,0 +1,161 @@
+"""The master process: owns simulated time and enforces the macro-step protocol over Zenoh.
+
+Protocol, master side:
+
+1. declare the master's liveliness token, collect announcements of the participants the run
+   needs (robot, workpiece); refuse a schema version or ports that do not fit, with one line;
+   ignore (and log) a second instance of a name already accepted;
+2. ``init`` each accepted instance with the scenario (the robot first: the workpiece needs the
+   robot's outputs at t = 0), wait for ``ready``;
+3. step with the scheme of the scenario (the same master algorithm as ``cosim run``), every
+   result awaited within the step deadline; a participant whose liveliness token leaves aborts
+   the run at once, naming it and the step;
+4. ``stop`` (ok or error), collect the participants' ``bye`` statistics, write ``summary.json``.
+
+Exit codes: 0 run complete, 1 run aborted (participant lost, divergence), 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import sys
+import time
+import uuid
+from pathlib import Path
+
+from cosim import codec
+from cosim.progress import Progress
+from cosim.rundir import write_json, write_run_dir
+from cosim.scenario import ScenarioError, load
+from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, config, endpoints
+from master_node import harness
+from master_node.algorithms import CouplingError
+from master_node.remote import ParticipantLostError, RemoteParticipant
+from schemas.messages import Announce, Stop
+
+ROLES = ("robot", "workpiece")
+log = logging.getLogger("cosim.master")
+
+
+class HandshakeError(RuntimeError):
+    pass
+
+
+def _ports(ports: list) -> list[tuple[str, str, int]]:
+    return [(p.name, p.unit, p.size) for p in ports]
+
+
+def collect(bus: Bus, timeout_s: float) -> dict[str, Announce]:
+    """Announcements of the participants the run needs, first instance of each name wins."""
+    inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    bus.subscribe(bus.key("*", "announce"), lambda key, payload: inbox.put(payload))
+    accepted: dict[str, Announce] = {}
+    deadline = time.monotonic() + timeout_s
+    while len(accepted) < len(ROLES):
+        left = deadline - time.monotonic()
+        if left <= 0:
+            missing = ", ".join(r for r in ROLES if r not in accepted)
+            raise HandshakeError(f"no announcement from {missing} in run {bus.run!r} within {timeout_s:g} s")
+        try:
+            payload = inbox.get(timeout=left)
+        except queue.Empty:
+            continue
+        try:
+            ann = codec.decode("announce", payload, bus.run)
+        except codec.DecodeError as exc:
+            raise HandshakeError(f"refused an announcement: {exc}") from None
+        if ann.name not in ROLES:
+            log.warning("ignored participant %r: this run needs %s", ann.name, ", ".join(ROLES))
+            continue
+        if ann.name in accepted:
+            if ann.instance != accepted[ann.name].instance:
+                log.warning("ignored a second %r (instance %s, pid %d): %s already joined", ann.name, ann.instance,
+                            ann.pid, accepted[ann.name].instance)
+            continue
+        accepted[ann.name] = ann
+        log.info("%s joined: instance %s, pid %d on %s", ann.name, ann.instance, ann.pid, ann.host)
+    robot, wp = accepted["robot"], accepted["workpiece"]
+    for a, b in ((robot, wp), (wp, robot)):
+        if _ports(a.outputs) != _ports(b.inputs):
+            raise HandshakeError(f"ports do not match: {a.name} outputs {_ports(a.outputs)}, "
+                                 f"{b.name} inputs {_ports(b.inputs)}")
+    return accepted
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m master_node", description=__doc__.splitlines()[0])
+    ap.add_argument("scenario")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--run", default=os.environ.get("COSIM_RUN", "default"), help="run id (env COSIM_RUN)")
+    ap.add_argument("--listen", action="append", help=f"Zenoh endpoint(s) to listen on (env COSIM_LISTEN; default "
+                                                      f"{DEFAULT_ENDPOINT} unless --connect is given)")
+    ap.add_argument("--connect", action="append", help="Zenoh endpoint(s) to connect to, e.g. a router (env "
+                                                       "COSIM_CONNECT)")
+    ap.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"))
+    ap.add_argument("--step-timeout", type=float, default=1.0, help="seconds a participant has for one step")
+    ap.add_argument("--init-timeout", type=float, default=120.0, help="seconds to wait for participants to join")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s master: %(message)s", stream=sys.stderr)
+    try:
+        sc = load(args.scenario, args.set)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    connect = endpoints(args.connect, "COSIM_CONNECT")
+    listen = endpoints(args.listen, "COSIM_LISTEN") or ([] if connect else [DEFAULT_ENDPOINT])
+    try:
+        bus = Bus(args.run, config(args.mode, listen, connect))
+    except (ValueError, TransportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    write_run_dir(out, sc)
+    proxies: dict[str, RemoteParticipant] = {}
+    status, reason, code = "error", "", 1
+    result = None
+    start = time.perf_counter()
+    try:
+        bus.token("master", uuid.uuid4().hex[:12])
+        announced = collect(bus, args.init_timeout)
+        for name in ROLES:
+            proxies[name] = RemoteParticipant(bus, announced[name], sc.data, sc.micro_step, args.step_timeout,
+                                              args.init_timeout, log)
+
+        def on_liveliness(key: str, alive: bool) -> None:
+            parts = key.split("/")  # cosim/<run>/<name>/alive/<instance>
+            if len(parts) == 5 and not alive and parts[2] in proxies and parts[4] == proxies[parts[2]].instance:
+                proxies[parts[2]].lost("its liveliness token left the network")
+
+        bus.watch_liveliness(bus.key("*", "alive/*"), on_liveliness)
+        progress = Progress("master", sc.n_macro, enabled=not args.quiet)
+        result = harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]))
+        progress.close()
+        status, reason, code = "ok", "run complete", 0
+    except HandshakeError as exc:
+        reason, code = str(exc), 2
+    except (ParticipantLostError, CouplingError) as exc:
+        reason, code = str(exc), 1
+    except KeyboardInterrupt:
+        reason, code = "interrupted", 130
+    finally:
+        try:
+            bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
+            stats = {name: p.collect_bye(2.0) for name, p in proxies.items()}
+        finally:
+            bus.close()
+    wall = time.perf_counter() - start
+    summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
+    summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3),
+                   participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
+                                 for n, p in proxies.items()})
+    write_json(out / "summary.json", summary)
+    if code == 0:
+        log.info("run %s complete: %d macro steps in %.2f s", args.run, result.macro_steps if result else 0, wall)
+    else:
+        print(f"error: {reason}", file=sys.stderr)
+    return code
