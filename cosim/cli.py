@@ -165,6 +165,96 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from cosim.transport import DEFAULT_ENDPOINT, config, endpoints
+
+    listen = endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
+    try:
+        session = zenoh.open(config("router", listen, endpoints(args.connect, "COSIM_CONNECT")))
+    except zenoh.ZError as exc:
+        raise UserError(f"router: cannot listen on {', '.join(listen)}: {exc}") from None
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    print(f"router listening on {', '.join(listen)} (Ctrl-C to stop)", flush=True)
+    while not done.wait(0.5):
+        pass
+    session.close()
+    return 0
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    import os
+    import signal
+    import subprocess
+    import uuid
+
+    from cosim.transport import check_run_id, free_port
+
+    sc = _scenario(args)  # fail early, with the one-line error, before any process starts
+    run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = Path(args.out)
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    sets = [item for kv in args.set for item in ("--set", kv)]
+    master_cmd = [sys.executable, "-m", "master_node", str(args.scenario), "--out", str(out), "--run", run,
+                  "--listen", endpoint, *sets] + (["--quiet"] if args.quiet else [])
+    procs: dict[str, subprocess.Popen[bytes]] = {}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
+    try:
+        procs["master"] = subprocess.Popen(master_cmd, env=env)
+        for role in ("robot", "workpiece"):
+            with open(logs / f"{role}.log", "wb") as log_file:
+                procs[role] = subprocess.Popen([sys.executable, "-m", f"{role}_node", "--run", run, "--connect",
+                                                endpoint], env=env, stdout=log_file, stderr=subprocess.STDOUT)
+        code = procs["master"].wait()
+    except KeyboardInterrupt:
+        print("launch: interrupted, stopping the run", file=sys.stderr)
+        if procs.get("master") and procs["master"].poll() is None:
+            procs["master"].send_signal(signal.SIGINT)
+        code = 130
+    finally:
+        deadline = time.monotonic() + 10.0
+        for name, proc in procs.items():
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                print(f"launch: {name} did not stop, killing it", file=sys.stderr)
+                proc.kill()
+                proc.wait(timeout=5)
+    for role in ("robot", "workpiece"):
+        rc = procs[role].returncode if role in procs else None
+        if rc not in (0, None) and code == 0:
+            code = 1
+    return code
+
+
+PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "workpiece": "workpiece_node"}
+
+
+def _process_command(name: str, argv: Sequence[str]) -> int:
+    if name == "master":
+        from master_node.process import main as master_main
+
+        return master_main(list(argv))
+    from cosim.node import main as node_main
+
+    if name == "robot":
+        from robot_node.participant import RobotParticipant
+
+        return node_main(list(argv), "robot", RobotParticipant, RobotParticipant.from_scenario)
+    from workpiece_node.participant import WorkpieceParticipant
+
+    return node_main(list(argv), "workpiece", WorkpieceParticipant, WorkpieceParticipant.from_scenario)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="cosim", description="Co-simulation of robotic milling (robot + workpiece over Zenoh).")
     p.add_argument("--version", action="version", version=f"cosim {__version__}")
@@ -197,10 +287,27 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("reference", help="reference run directory (usually cosim mono)")
     c.add_argument("--json", help="where to write the JSON (default RUN/compare.json)")
     c.set_defaults(func=cmd_compare)
+
+    la = sub.add_parser("launch", help="the three processes (master, robot, workpiece) on this machine, over Zenoh")
+    _add_scenario(la)
+    la.add_argument("--out", required=True, help="output directory (as cosim run, plus logs/)")
+    la.add_argument("--run", help="run id (default: a new one)")
+    la.set_defaults(func=cmd_launch)
+
+    ro = sub.add_parser("router", help="a Zenoh router, for nodes on several machines")
+    ro.add_argument("--listen", action="append", help="endpoint(s) (default tcp/127.0.0.1:7447; env COSIM_LISTEN)")
+    ro.add_argument("--connect", action="append", help="other routers to connect to (env COSIM_CONNECT)")
+    ro.set_defaults(func=cmd_router)
+    for name in PROCESS_COMMANDS:
+        sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",
+                       add_help=False)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in PROCESS_COMMANDS:
+        return _process_command(argv[0], argv[1:])
     try:
         args = build_parser().parse_args(argv)
         return int(args.func(args))

@@ -22,6 +22,7 @@ import logging
 import os
 import queue
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -57,11 +58,18 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
                   others[0].rsplit("/", 1)[-1])
         return EXIT_REFUSED
     inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-    def into_inbox(kind: str) -> Callable[[str, bytes], None]:
-        return lambda key, payload: inbox.put((kind, payload))
+    pending_steps: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    handler: list[Callable[[bytes], None] | None] = [None]
 
-    for kind in ("init", "step"):
-        bus.subscribe(bus.key(name, kind), into_inbox(kind))
+    def on_step(key: str, payload: bytes) -> None:
+        fn = handler[0]
+        if fn is None:
+            pending_steps.put(payload)
+        else:
+            fn(payload)
+
+    bus.subscribe(bus.key(name, "init"), lambda key, payload: inbox.put(("init", payload)))
+    bus.subscribe(bus.key(name, "step"), on_step)
     bus.subscribe(bus.key("master", "stop"), lambda key, payload: inbox.put(("stop", payload)))
     bus.watch_liveliness(bus.key("master", "alive/*"),
                          lambda key, alive: inbox.put(("master-alive" if alive else "master-lost", b"")))
@@ -91,7 +99,7 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             kind, payload = inbox.get(timeout=max(0.01, min(0.25, next_announce - now)))
         except queue.Empty:
             continue
-        if kind in ("master-alive", "master-lost", "step"):
+        if kind in ("master-alive", "master-lost"):
             continue
         if kind == "stop":
             log.error("the run ended before this participant joined")
@@ -120,81 +128,120 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             return EXIT_FAILED
         obs = np.zeros(len(model.columns))
         model.observe(obs)
+        stepper = _Stepper(model, bus, name, instance, stats, reject, log, obs, inbox)
+        handler[0] = stepper.handle
         bus.publish(name, Ready(run=run, name=name, instance=instance, outputs=y0.tolist(), observe=obs.tolist()))
         log.info("ready in run %r as %s", run, instance)
 
-    # --- stepping ----------------------------------------------------------------------------
-    current = saved = 0
-    last_seq = -1
+    # --- stepping: in the subscriber's callback thread, which saves a thread hand-off per step
+    # (about 0.2 ms on loopback); the main thread only waits for stop or the master leaving ----
+    while not pending_steps.empty():  # commands that arrived before the model existed
+        reject(f"step before the handshake ({len(pending_steps.get())} bytes)")
     last_message = time.monotonic()
     while True:
         try:
             kind, payload = inbox.get(timeout=1.0)
         except queue.Empty:
-            if time.monotonic() - last_message > idle_timeout_s:
+            if time.monotonic() - max(last_message, stepper.last_command) > idle_timeout_s:
                 log.error("no command for %.0f s; leaving", idle_timeout_s)
                 return EXIT_FAILED
             continue
         last_message = time.monotonic()
+        if kind == "failed":
+            return EXIT_FAILED
         if kind == "master-lost":
             log.error("the master of run %r is gone", run)
             return EXIT_FAILED
-        if kind == "master-alive":
-            continue
         if kind == "stop":
             try:
                 stop = codec.decode("stop", payload, run)
             except codec.DecodeError as exc:
                 reject(str(exc))
                 continue
-            bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
+            with stepper.lock:
+                handler[0] = None
+                bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
             log.info("stop (%s): %s", stop.status, stop.reason)
             return EXIT_OK if stop.status == "ok" else EXIT_FAILED
         if kind == "init":
             reject("init after the handshake")
-            continue
+
+
+class _Stepper:
+    """Handles step commands for one initialised model; see the module docstring."""
+
+    def __init__(self, model: Participant, bus: Bus, name: str, instance: str, stats: dict[str, Any],
+                 reject: Callable[[str], None], log: logging.Logger, obs: np.ndarray,
+                 inbox: queue.SimpleQueue[tuple[str, bytes]]) -> None:
+        self.model = model
+        self.bus = bus
+        self.name = name
+        self.instance = instance
+        self.stats = stats
+        self.reject = reject
+        self.log = log
+        self.obs = obs
+        self.inbox = inbox
+        self.lock = threading.Lock()
+        self.current = 0
+        self.saved = 0
+        self.last_seq = -1
+        self.last_command = time.monotonic()
+        self.broken = False
+
+    def handle(self, payload: bytes) -> None:
+        with self.lock:
+            if self.broken:
+                return
+            try:
+                self._handle(payload)
+            except Exception as exc:  # a broken model: report and leave (failure contract)
+                self.broken = True
+                self.log.exception("step failed")
+                self.bus.publish(self.name, Error(run=self.bus.run, name=self.name, instance=self.instance,
+                                                  step=None, message=str(exc)))
+                self.inbox.put(("failed", b""))
+
+    def _handle(self, payload: bytes) -> None:
+        self.last_command = time.monotonic()
         try:
-            cmd = codec.decode("step", payload, run)
+            cmd = codec.decode("step", payload, self.bus.run)
         except codec.DecodeError as exc:
-            reject(str(exc))
-            continue
-        if cmd.name != name or cmd.instance != instance:
-            reject(f"step {cmd.step} addressed to {cmd.name}/{cmd.instance}")
-            continue
-        if cmd.seq <= last_seq:
-            reject(f"step {cmd.step}: sequence number {cmd.seq} already seen (last {last_seq})")
-            continue
-        expected = saved if cmd.restore else current
+            self.reject(str(exc))
+            return
+        if cmd.name != self.name or cmd.instance != self.instance:
+            self.reject(f"step {cmd.step} addressed to {cmd.name}/{cmd.instance}")
+            return
+        if cmd.seq <= self.last_seq:
+            self.reject(f"step {cmd.step}: sequence number {cmd.seq} already seen (last {self.last_seq})")
+            return
+        expected = self.saved if cmd.restore else self.current
         if cmd.micro_index != expected:
-            reject(f"step {cmd.step} iteration {cmd.iteration}: starts at micro step {cmd.micro_index}, "
-                   f"the state is at {expected}")
-            continue
-        last_seq = cmd.seq
+            self.reject(f"step {cmd.step} iteration {cmd.iteration}: starts at micro step {cmd.micro_index}, "
+                        f"the state is at {expected}")
+            return
+        self.last_seq = cmd.seq
+        stats = self.stats
         stats["commands"] += 1
-        try:
-            t0 = time.perf_counter()
-            if cmd.restore:
-                model.restore()
-                stats["restores"] += 1
-                current = saved
-            if cmd.save:
-                model.save()
-                saved = current
-            y = model.step(cmd.micro_index, cmd.n_micro, np.asarray(cmd.inputs, dtype=np.float64))
-            model.observe(obs)
-            dt = time.perf_counter() - t0
-        except Exception as exc:  # a broken model: report and leave (failure contract)
-            log.exception("step %d failed", cmd.step)
-            bus.publish(name, Error(run=run, name=name, instance=instance, step=cmd.step, message=str(exc)))
-            return EXIT_FAILED
-        current = cmd.micro_index + cmd.n_micro
+        model = self.model
+        t0 = time.perf_counter()
+        if cmd.restore:
+            model.restore()
+            stats["restores"] += 1
+        if cmd.save:
+            model.save()
+            self.saved = cmd.micro_index
+        y = model.step(cmd.micro_index, cmd.n_micro, np.asarray(cmd.inputs, dtype=np.float64))
+        model.observe(self.obs)
+        dt = time.perf_counter() - t0
+        self.current = cmd.micro_index + cmd.n_micro
         stats["compute_s"] += dt
         if cmd.iteration == 0:
             stats["steps"] += 1
-        bus.publish(name, Result(run=run, name=name, instance=instance, seq=cmd.seq, step=cmd.step,
-                                 iteration=cmd.iteration, t=cmd.t + cmd.h, outputs=y.tolist(),
-                                 work=model.interface_work(), observe=obs.tolist(), compute_s=dt))
-
+        self.bus.publish(self.name, Result(run=self.bus.run, name=self.name, instance=self.instance, seq=cmd.seq,
+                                           step=cmd.step, iteration=cmd.iteration, t=cmd.t + cmd.h,
+                                           outputs=y.tolist(), work=model.interface_work(),
+                                           observe=self.obs.tolist(), compute_s=dt))
 
 def main(argv: list[str] | None, role: str, template: type[Participant],
          factory: Callable[[Scenario], Participant]) -> int:

@@ -18,6 +18,7 @@ import contextlib
 import json
 import os
 import re
+import socket
 import threading
 from collections.abc import Callable, Iterable
 from typing import Any
@@ -39,6 +40,13 @@ def check_run_id(run: str) -> str:
     if not _RUN_ID.match(run):
         raise ValueError(f"run id {run!r}: expected 1-64 characters from A-Z a-z 0-9 _ . -")
     return run
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
 
 
 def split_endpoints(value: str | None) -> list[str]:

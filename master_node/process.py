@@ -140,12 +140,14 @@ def main(argv: list[str] | None = None) -> int:
         reason, code = str(exc), 2
     except (ParticipantLostError, CouplingError) as exc:
         reason, code = str(exc), 1
+        log.error("aborting run %s: %s", args.run, reason)
     except KeyboardInterrupt:
         reason, code = "interrupted", 130
     finally:
         try:
             bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
-            stats = {name: p.collect_bye(2.0) for name, p in proxies.items()}
+            deadline = time.monotonic() + (2.0 if code == 0 else 0.5)
+            stats = {name: p.collect_bye(deadline) for name, p in proxies.items()}
         finally:
             bus.close()
     wall = time.perf_counter() - start

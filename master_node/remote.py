@@ -51,6 +51,7 @@ class RemoteParticipant(Participant):
         self._work = 0.0
         self.compute_s = 0.0
         self.rejected = 0
+        self.gone = False
         for kind in ("ready", "result", "error", "bye"):
             bus.subscribe(bus.key(self.name, kind), self._into_inbox(kind))
 
@@ -59,6 +60,7 @@ class RemoteParticipant(Participant):
 
     def lost(self, reason: str) -> None:
         """Called from the liveliness watcher."""
+        self.gone = True
         self.inbox.put(("lost", reason))
 
     def _wait(self, kind: str, timeout: float, what: str, seq: int | None = None) -> Any:
@@ -138,9 +140,9 @@ class RemoteParticipant(Participant):
     def interface_work(self) -> float:
         return self._work
 
-    def collect_bye(self, timeout_s: float) -> dict[str, Any] | None:
-        deadline = time.monotonic() + timeout_s
-        while (left := deadline - time.monotonic()) > 0:
+    def collect_bye(self, deadline: float) -> dict[str, Any] | None:
+        """The participant's statistics, if it says bye before ``deadline`` (time.monotonic)."""
+        while not self.gone and (left := deadline - time.monotonic()) > 0:
             try:
                 got, payload = self.inbox.get(timeout=left)
             except queue.Empty:

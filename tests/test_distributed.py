@@ -1,0 +1,243 @@
+"""The distributed runtime with real processes and real Zenoh sessions on loopback.
+
+Every process is started in its own session group and killed at teardown; every wait has a
+timeout. Multicast scouting is off everywhere (``cosim.transport.config``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim import codec, scenario
+from cosim.transport import Bus, config, free_port
+from master_node import harness
+from schemas.messages import Announce, Port, Step
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = ROOT / "scenarios" / "short.toml"
+PY = sys.executable
+
+
+class Procs:
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process)
+        proc = subprocess.Popen([PY, *args], stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        proc.log_file = log  # type: ignore[attr-defined]
+        self.procs.append(proc)
+        return proc
+
+    def log(self, name: str) -> str:
+        return (self.tmp / f"{name}.log").read_text(errors="replace")
+
+    def cleanup(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=10)
+            proc.log_file.close()  # type: ignore[attr-defined]
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    p = Procs(tmp_path)
+    yield p
+    p.cleanup()
+
+
+def start_run(procs: Procs, run: str, out: Path, *sets: str, endpoint: str, router: bool = False,
+              master_args: tuple[str, ...] = ()) -> dict[str, subprocess.Popen[bytes]]:
+    where = ("--connect", endpoint) if router else ("--listen", endpoint)
+    sargs = [x for kv in sets for x in ("--set", kv)]
+    master = procs.start(f"master-{run}", "-m", "master_node", str(SHORT), "--out", str(out), "--run", run, *where,
+                         "--quiet", *sargs, *master_args)
+    robot = procs.start(f"robot-{run}", "-m", "robot_node", "--run", run, "--connect", endpoint)
+    wp = procs.start(f"workpiece-{run}", "-m", "workpiece_node", "--run", run, "--connect", endpoint)
+    return {"master": master, "robot": robot, "workpiece": wp}
+
+
+def in_process(tmp: Path, *sets: str) -> tuple[np.ndarray, np.ndarray]:
+    out = tmp / "inproc"
+    harness.run(scenario.load(SHORT, list(sets)), out)
+    return np.load(out / "timeseries.npy"), np.load(out / "iterations.npy")
+
+
+def assert_identical(out: Path, ref: tuple[np.ndarray, np.ndarray]) -> None:
+    ts, its = np.load(out / "timeseries.npy"), np.load(out / "iterations.npy")
+    assert ts.shape == ref[0].shape and its.shape == ref[1].shape
+    for name in ts.dtype.names or ():
+        assert np.array_equal(ts[name], ref[0][name]), name
+    for name in its.dtype.names or ():
+        assert np.array_equal(its[name], ref[1][name]), name
+
+
+def wait_all(ps: dict[str, subprocess.Popen[bytes]], timeout: float) -> dict[str, int]:
+    deadline = time.monotonic() + timeout
+    return {k: p.wait(timeout=max(0.1, deadline - time.monotonic())) for k, p in ps.items()}
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel", "iterative"])
+def test_launch_is_bit_identical_to_in_process(scheme: str, tmp_path: Path) -> None:
+    sets = (f"cosim.scheme={scheme}", "cosim.macro_step_s=2e-4")
+    out = tmp_path / "launch"
+    cmd = [PY, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet"]
+    for kv in sets:
+        cmd += ["--set", kv]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_identical(out, in_process(tmp_path, *sets))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["kind"] == "cosim-distributed"
+    for name in ("robot", "workpiece"):
+        bye = summary["participants"][name]["bye"]
+        assert bye["steps"] == 2250 and bye["rejected"] == 0
+
+
+def test_two_runs_share_a_router_without_interfering(procs: Procs, tmp_path: Path) -> None:
+    """Router, and for each of two runs a master, robot and workpiece: seven processes, explicit
+    endpoints, one Zenoh network."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    procs.start("router", "-m", "cosim.cli", "router", "--listen", endpoint)
+    a = start_run(procs, "run-a", tmp_path / "a", "cosim.scheme=jacobi", "cosim.macro_step_s=2e-4",
+                  endpoint=endpoint, router=True)
+    b = start_run(procs, "run-b", tmp_path / "b", "cosim.scheme=gauss-seidel", "cosim.macro_step_s=2e-4",
+                  "cosim.extrapolation=0", endpoint=endpoint, router=True)
+    codes = {**{f"a-{k}": v for k, v in wait_all(a, 240).items()}, **{f"b-{k}": v for k, v in wait_all(b, 240).items()}}
+    assert all(c == 0 for c in codes.values()), (codes, procs.log("master-run-a")[-1500:])
+    assert_identical(tmp_path / "a", in_process(tmp_path / "ra", "cosim.scheme=jacobi", "cosim.macro_step_s=2e-4"))
+    assert_identical(tmp_path / "b", in_process(tmp_path / "rb", "cosim.scheme=gauss-seidel",
+                                                "cosim.macro_step_s=2e-4", "cosim.extrapolation=0"))
+
+
+LONG = ("scenario.duration_s=0.45", "cosim.scheme=iterative", "cosim.macro_step_s=1e-5")
+
+
+def _stepping(out: Path) -> bool:
+    """The master has written a first chunk of rows: the run is past the handshake."""
+    path = out / "timeseries.npy"
+    return path.exists() and path.stat().st_size > 4096 * 8 * 24
+
+
+@pytest.mark.parametrize("fault", ["kill", "hang"])
+def test_a_lost_participant_aborts_the_run_within_2_s(fault: str, procs: Procs, tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    ps = start_run(procs, "fault", out, *LONG, endpoint=endpoint)
+    wait_for(lambda: _stepping(out), 120, "the run to step")
+    victim = ps["robot" if fault == "kill" else "workpiece"]
+    os.kill(victim.pid, signal.SIGKILL if fault == "kill" else signal.SIGSTOP)
+    t0 = time.monotonic()
+    code = ps["master"].wait(timeout=20)
+    elapsed = time.monotonic() - t0
+    assert code == 1
+    assert elapsed < 2.0, f"master took {elapsed:.2f} s to abort"
+    log = procs.log("master-fault")
+    name = "robot" if fault == "kill" else "workpiece"
+    assert f"error: {name} " in log and "step" in log, log[-1000:]
+    other = ps["workpiece" if fault == "kill" else "robot"]
+    assert other.wait(timeout=10) == 1
+    if fault == "hang":
+        os.kill(victim.pid, signal.SIGKILL)
+    # what was computed so far is on disk and readable
+    ts = np.load(out / "timeseries.npy")
+    assert len(ts) > 4096 and np.all(np.diff(ts["t_s"]) > 0)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "error" and name in summary["reason"]
+
+
+def test_a_second_participant_with_the_same_name_is_refused(procs: Procs, tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.1")
+    ps = start_run(procs, "dup", out, *sets, endpoint=endpoint)
+    wait_for(lambda: _stepping(out), 120, "the run to step")
+    twin = procs.start("twin", "-m", "robot_node", "--run", "dup", "--connect", endpoint)
+    assert twin.wait(timeout=30) == 3
+    assert "already in run 'dup'" in procs.log("twin")
+    assert wait_all(ps, 240) == {"master": 0, "robot": 0, "workpiece": 0}
+    assert_identical(out, in_process(tmp_path, *sets))
+
+
+def test_garbled_foreign_and_out_of_order_messages_are_rejected(procs: Procs, tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.1")
+    ps = start_run(procs, "noise", out, *sets, endpoint=endpoint)
+    wait_for(lambda: _stepping(out), 120, "the run to step")
+    bus = Bus("noise", config("peer", [], [endpoint]))
+    try:
+        time.sleep(0.5)  # let the session join
+        good = Step(run="noise", name="robot", instance="?", seq=10**9, step=0, iteration=0, micro_index=0,
+                    n_micro=1, t=0.0, h=1e-5, save=False, restore=False, inputs=[[0.0, 0.0, 0.0]])
+        payloads = [
+            b"\x00\xffnot json",                                             # garbled
+            codec.encode(good)[:40],                                         # truncated
+            codec.encode(Step(**{**_fields(good), "run": "someone-else"})),  # another run
+            codec.encode(good),                                              # wrong instance, out of order
+            b'{"type":"step","schema_version":7,"run":"noise"}',             # another schema version
+        ]
+        for payload in payloads:
+            bus.put(bus.key("robot", "step"), payload)
+            bus.put(bus.key("robot", "result"), payload)
+        time.sleep(0.5)
+    finally:
+        bus.close()
+    assert wait_all(ps, 240) == {"master": 0, "robot": 0, "workpiece": 0}
+    assert_identical(out, in_process(tmp_path, *sets))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["participants"]["robot"]["bye"]["rejected"] == len(payloads)
+    assert "rejected" in procs.log("robot-noise")
+
+
+def _fields(msg: Step) -> dict:
+    return {f: getattr(msg, f) for f in msg.__struct_fields__}
+
+
+@pytest.mark.parametrize("problem", ["schema", "ports"])
+def test_handshake_refuses_a_bad_announcement(problem: str, procs: Procs, tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    master = procs.start("master", "-m", "master_node", str(SHORT), "--out", str(out), "--run", "hs", "--listen",
+                         endpoint, "--quiet", "--init-timeout", "30")
+    bus = Bus("hs", config("peer", [], [endpoint]))
+    try:
+        time.sleep(1.0)
+        ann = Announce(run="hs", name="robot", role="robot", instance="fake", pid=1, host="test",
+                       inputs=[Port("force", "N", 3)], outputs=[Port("position", "m", 3), Port("velocity", "m/s", 3)],
+                       columns=[], capabilities=[])
+        if problem == "schema":
+            payload = codec.encode(ann).replace(b'"schema_version":1', b'"schema_version":2')
+            bus.put(bus.key("robot", "announce"), payload)
+        else:
+            procs.start("workpiece", "-m", "workpiece_node", "--run", "hs", "--connect", endpoint)
+            bad = Announce(**{**{f: getattr(ann, f) for f in ann.__struct_fields__},
+                              "outputs": [Port("position", "mm", 3), Port("velocity", "m/s", 3)]})
+            bus.put(bus.key("robot", "announce"), codec.encode(bad))
+        assert master.wait(timeout=40) == 2
+    finally:
+        bus.close()
+    err = procs.log("master").strip().splitlines()[-1]
+    assert err.startswith("error: ")
+    assert ("schema_version" in err) if problem == "schema" else ("ports do not match" in err and "'mm'" in err)
