@@ -161,6 +161,8 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             with stepper.lock:
                 handler[0] = None
                 bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
+            # give the bye time to leave before the session (and the token) closes
+            time.sleep(0.2)
             log.info("stop (%s): %s", stop.status, stop.reason)
             return EXIT_OK if stop.status == "ok" else EXIT_FAILED
         if kind == "init":

@@ -52,6 +52,7 @@ class RemoteParticipant(Participant):
         self.compute_s = 0.0
         self.rejected = 0
         self.gone = False
+        self.lost_seen = False  # the "lost" event was taken from the inbox already
         for kind in ("ready", "result", "error", "bye"):
             bus.subscribe(bus.key(self.name, kind), self._into_inbox(kind))
 
@@ -74,6 +75,7 @@ class RemoteParticipant(Participant):
             except queue.Empty:
                 continue
             if got == "lost":
+                self.lost_seen = True
                 raise ParticipantLostError(f"{self.name} was lost during {what} ({payload})")
             if got == "bye":
                 continue
@@ -141,12 +143,15 @@ class RemoteParticipant(Participant):
         return self._work
 
     def collect_bye(self, deadline: float) -> dict[str, Any] | None:
-        """The participant's statistics, if it says bye before ``deadline`` (time.monotonic)."""
-        while not self.gone and (left := deadline - time.monotonic()) > 0:
+        """The participant's statistics, if it says bye before ``deadline`` (time.monotonic). Its
+        bye comes before its liveliness token leaves, so the inbox is read in order."""
+        while not self.lost_seen and (left := deadline - time.monotonic()) > 0:
             try:
                 got, payload = self.inbox.get(timeout=left)
             except queue.Empty:
                 break
+            if got == "lost":
+                return None
             if got != "bye":
                 continue
             try:
