@@ -13,6 +13,7 @@ robot's outputs are the workpiece's inputs and the other way round (checked port
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections import deque
 from dataclasses import dataclass
@@ -113,6 +114,8 @@ class Master:
         self.history: dict[str, deque[np.ndarray]] = {robot.name: deque(maxlen=3), workpiece.name: deque(maxlen=3)}
         self.tolerance = {p.name: self._tol_vector(p) for p in (robot, workpiece)}
         self.not_converged = 0
+        # what a non-iterative step reports: one pass, nothing measured (read-only)
+        self._single = StepStats(1, np.zeros(len(robot.outputs) + len(workpiece.outputs)), True)
 
     def _tol_vector(self, p: Participant) -> np.ndarray:
         return np.concatenate([np.full(port.size, self.cfg.abs_tol[port.unit]) for port in p.outputs])
@@ -128,7 +131,7 @@ class Master:
 
     def _accept(self, outputs: dict[str, np.ndarray]) -> None:
         for name, y in outputs.items():
-            if not np.all(np.isfinite(y)):
+            if not math.isfinite(float(y.sum())):  # any NaN or inf makes the sum non-finite
                 raise CouplingError(f"diverged: {name} outputs are not finite at t = "
                                     f"{(self.step + self.cfg.n_micro) * self.robot.micro_step:.6g} s")
             self.history[name].appendleft(y)
@@ -162,7 +165,7 @@ class Jacobi(Master):
         y_r = self.robot.end_step()
         y_w = self.workpiece.end_step()
         self._accept({self.robot.name: y_r, self.workpiece.name: y_w})
-        return StepStats(1, np.zeros(len(self.robot.outputs) + len(self.workpiece.outputs)), True)
+        return self._single
 
 
 class GaussSeidel(Master):
@@ -171,7 +174,7 @@ class GaussSeidel(Master):
         y1 = self.first.step(self.step, n, self._inputs_extrapolated(self.first))
         y2 = self.second.step(self.step, n, interpolation_coeffs(self.latest(self.first), y1))
         self._accept({self.first.name: y1, self.second.name: y2})
-        return StepStats(1, np.zeros(len(self.first.outputs) + len(self.second.outputs)), True)
+        return self._single
 
 
 class Iterative(Master):

@@ -99,11 +99,14 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
     max_it = 0
     energy = 0.0
 
+    observers = [(p, obs[p.name], cols[p.name]) for p in (robot, workpiece)]
+
     def fill(i: int, t: float) -> None:
-        rows[i, 0] = t
-        for p in (robot, workpiece):
-            p.observe(obs[p.name])
-            rows[i, cols[p.name]] = obs[p.name]
+        row = rows[i]
+        row[0] = t
+        for p, values, idx in observers:
+            p.observe(values)
+            row[idx] = values
 
     start = time.perf_counter()
     with TimeSeriesWriter(out / "timeseries.npy", total + 1) as ts, \

@@ -241,3 +241,26 @@ def test_handshake_refuses_a_bad_announcement(problem: str, procs: Procs, tmp_pa
     err = procs.log("master").strip().splitlines()[-1]
     assert err.startswith("error: ")
     assert ("schema_version" in err) if problem == "schema" else ("ports do not match" in err and "'mm'" in err)
+
+
+def test_ctrl_c_on_launch_stops_all_three_processes(tmp_path: Path) -> None:
+    psutil = pytest.importorskip("psutil")
+    out = tmp_path / "out"
+    cmd = [PY, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet", *(x for kv in LONG
+                                                                                          for x in ("--set", kv))]
+    launch = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        wait_for(lambda: _stepping(out), 120, "the run to step")
+        children = psutil.Process(launch.pid).children(recursive=True)
+        assert len(children) == 3
+        os.kill(launch.pid, signal.SIGINT)
+        assert launch.wait(timeout=20) != 0
+        gone, alive = psutil.wait_procs(children, timeout=15)
+        assert not alive, [p.cmdline() for p in alive]
+        assert json.loads((out / "summary.json").read_text())["status"] == "error"
+    finally:
+        if launch.poll() is None:
+            os.killpg(launch.pid, signal.SIGKILL)
+        launch.wait(timeout=10)
+        if launch.stdout:
+            launch.stdout.close()

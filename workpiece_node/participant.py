@@ -30,6 +30,8 @@ class WorkpieceParticipant(Participant):
         self.force = np.zeros(3)
         self.last_input = np.zeros(6)  # x_r, v_r at the end of the last step
         self._work = np.zeros(1)
+        self._coeffs: np.ndarray | None = None
+        self._args: tuple = ()
         self._saved: tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @classmethod
@@ -55,12 +57,16 @@ class WorkpieceParticipant(Participant):
     def save(self) -> None:
         # The tip-trajectory rings need no copy: a repeated step rewrites exactly the samples the
         # abandoned attempt wrote, and the ring holds the history plus one macro step.
+        if self._coeffs is not None:
+            self.last_input[:] = self._coeffs.sum(axis=0)
+            self._coeffs = None
         self._saved = (self.state.copy(), self.step_index, self.fc.copy(), self.force.copy(),
                        self.last_input.copy())
 
     def restore(self) -> None:
         assert self._saved is not None, "restore before save"
         state, self.step_index, fc, force, last = self._saved
+        self._coeffs = None
         self.state[:] = state
         self.fc[:] = fc
         self.force[:] = force
@@ -72,11 +78,13 @@ class WorkpieceParticipant(Participant):
         if n_micro > self.max_block:
             raise RuntimeError(f"workpiece: macro step of {n_micro} micro steps exceeds the {self.max_block} "
                                "the geometry ring was sized for")
-        c = self.cutter
+        if not self._args:
+            c = self.cutter
+            self._args = (*self.params.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs)
         coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
-        workpiece_advance(self.state, step, n_micro, self.micro_step, *self.params.args(), c.params, c.psi, c.lagcs,
-                          c.lags, c.tipx, c.tipy, c.offs, coeffs, self.force, self.fc, self._work)
-        self.last_input[:] = coeffs.sum(axis=0)  # the input polynomial at s = 1
+        workpiece_advance(self.state, step, n_micro, self.micro_step, *self._args, coeffs, self.force, self.fc,
+                          self._work)
+        self._coeffs = coeffs  # the input at s = 1 (their sum) is needed only by observe
         self.step_index = step + n_micro
 
     def end_step(self) -> np.ndarray:
@@ -86,6 +94,9 @@ class WorkpieceParticipant(Participant):
         return float(self._work[0])
 
     def observe(self, out: np.ndarray) -> None:
+        if self._coeffs is not None:
+            self.last_input[:] = self._coeffs.sum(axis=0)
+            self._coeffs = None
         out[:3] = self.state[S_XW]
         out[3:6] = self.state[S_XT] - self.last_input[:3]
         out[6:9] = self.fc[:3]
