@@ -210,6 +210,15 @@ def cmd_launch(args: argparse.Namespace) -> int:
     print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
     try:
         procs["master"] = subprocess.Popen(master_cmd, env=env)
+        if not args.no_record:
+            mcap_path = out / "run.mcap"
+            procs["recorder"] = subprocess.Popen(
+                [sys.executable, "-m", "cosim.cli", "record", "--run", run, "--connect", endpoint, "--out",
+                 str(mcap_path), "--scenario", str(args.scenario)], env=env, stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT)
+            line = procs["recorder"].stdout.readline() if procs["recorder"].stdout else b""
+            if not line.startswith(b"recording"):
+                raise UserError(f"launch: the recorder did not start: {line.decode(errors='replace').strip()}")
         for role in ("robot", "workpiece"):
             with open(logs / f"{role}.log", "wb") as log_file:
                 procs[role] = subprocess.Popen([sys.executable, "-m", f"{role}_node", "--run", run, "--connect",
@@ -234,6 +243,49 @@ def cmd_launch(args: argparse.Namespace) -> int:
         if rc not in (0, None) and code == 0:
             code = 1
     return code
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from cosim import recording
+    from cosim.transport import check_run_id, config, endpoints
+
+    try:
+        run = check_run_id(args.run)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    connect = endpoints(args.connect, "COSIM_CONNECT")
+    listen = endpoints(args.listen, "COSIM_LISTEN")
+    stop = threading.Event()
+    ready = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    scenario_file = Path(args.scenario) if args.scenario else None
+
+    def announce_ready() -> None:
+        if ready.wait(30):
+            print(f"recording run {run} to {args.out}", flush=True)
+
+    threading.Thread(target=announce_ready, daemon=True).start()
+    log = recording.record(run, Path(args.out), config("peer", listen, connect or ([] if listen else
+                                                                                 ["tcp/127.0.0.1:7447"])),
+                           scenario_file, ready=ready, stop=stop)
+    print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}", flush=True)
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from cosim import recording
+
+    src = Path(args.mcap)
+    if not src.is_file():
+        raise UserError(f"{src}: no such file")
+    dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
+    n = recording.recover(src, dst)
+    print(f"recovered {n} messages from {src} -> {dst}")
+    return 0
 
 
 PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "workpiece": "workpiece_node"}
@@ -292,12 +344,25 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario(la)
     la.add_argument("--out", required=True, help="output directory (as cosim run, plus logs/)")
     la.add_argument("--run", help="run id (default: a new one)")
+    la.add_argument("--no-record", action="store_true", help="do not record the run to OUT/run.mcap")
     la.set_defaults(func=cmd_launch)
 
     ro = sub.add_parser("router", help="a Zenoh router, for nodes on several machines")
     ro.add_argument("--listen", action="append", help="endpoint(s) (default tcp/127.0.0.1:7447; env COSIM_LISTEN)")
     ro.add_argument("--connect", action="append", help="other routers to connect to (env COSIM_CONNECT)")
     ro.set_defaults(func=cmd_router)
+    rec = sub.add_parser("record", help="record every message of a run to MCAP (an observer on the bus)")
+    rec.add_argument("--run", required=True)
+    rec.add_argument("--out", required=True, help="MCAP file")
+    rec.add_argument("--scenario", help="scenario file to attach")
+    rec.add_argument("--connect", action="append", help="endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
+    rec.add_argument("--listen", action="append", help="endpoint(s) to listen on (env COSIM_LISTEN)")
+    rec.set_defaults(func=cmd_record)
+
+    rv = sub.add_parser("recover", help="rewrite a truncated MCAP file (a killed run) as a valid, indexed one")
+    rv.add_argument("mcap")
+    rv.add_argument("--out", help="output file (default NAME.recovered.mcap)")
+    rv.set_defaults(func=cmd_recover)
     for name in PROCESS_COMMANDS:
         sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",
                        add_help=False)

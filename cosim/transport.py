@@ -76,6 +76,8 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     # Keep retrying a connect endpoint that is not up yet instead of failing at open.
     conf.insert_json5("connect/exit_on_failure", "false")
     conf.insert_json5("connect/timeout_ms", "-1")
+    # every put carries its publisher's clock: recorders use it as the publish time
+    conf.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf
@@ -116,6 +118,19 @@ class Bus:
             callback(str(sample.key_expr), sample.payload.to_bytes())
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_raw(self, key: str, callback: Callable[[str, bytes, int | None], None]) -> None:
+        """As :meth:`subscribe`, plus the publish time (ns since the epoch) when stamped."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            ts = sample.timestamp
+            callback(str(sample.key_expr), sample.payload.to_bytes(),
+                     ts.get_time_as_ntp64().as_nanos() if ts is not None else None)
+
+        self._entities.append(self.session.declare_subscriber(key, on_sample))
+
+    def connected_peers(self) -> int:
+        return len(list(self.session.info.peers_zid())) + len(list(self.session.info.routers_zid()))
 
     def token(self, participant: str, instance: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(self.key(participant, f"alive/{instance}")))

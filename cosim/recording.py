@@ -1,0 +1,195 @@
+"""Recording a run to MCAP, as an observer on the bus (like a bag recorder).
+
+``cosim record`` subscribes to ``cosim/<run>/**`` and writes every message exchanged, one MCAP
+channel per key expression, each with the JSON Schema of its message type (``schemas/``), so a
+generic MCAP reader decodes every message from the file alone. Per message: log time (received),
+publish time (the publisher's Zenoh timestamp), a per-channel sequence number; the simulated time
+is in the message (``t``). The scenario and the software version go in as metadata, the scenario
+file as an attachment.
+
+Off the critical path: the subscriber callback only appends to a list; a writer thread drains it
+in batches. Chunks are small (256 KiB) and flushed as they close, so a kill -9 at any moment
+leaves every complete chunk readable; ``cosim recover`` rewrites such a file as a valid, indexed
+one.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+import schemas
+from cosim import __version__
+
+CHUNK_BYTES = 256 * 1024
+
+
+def message_kind(key: str) -> str | None:
+    """The message type of a key expression ``cosim/<run>/<participant>/<message>``."""
+    parts = key.split("/")
+    if len(parts) == 4 and parts[0] == "cosim" and parts[3] in schemas.MESSAGES:
+        return parts[3]
+    return None
+
+
+class McapLog:
+    """An MCAP file of bus messages; ``add`` is thread-safe and cheap, ``drain`` writes."""
+
+    def __init__(self, path: str | Path, run: str) -> None:
+        self.path = Path(path)
+        self.run = run
+        self._fh = open(self.path, "wb")  # noqa: SIM115 (owned until close)
+        self.writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.LZ4)
+        self.writer.start(profile="", library=f"cosim {__version__}")
+        self._schemas = {name: self.writer.register_schema(f"cosim.{name}", "jsonschema", schemas.text(name))
+                         for name in schemas.MESSAGES}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._pending: list[tuple[str, bytes, int, int]] = []
+        self._lock = threading.Lock()
+        self.counts: dict[str, int] = {}
+        self.written = 0
+        self.closed = False
+
+    def add(self, key: str, payload: bytes, publish_ns: int | None = None) -> None:
+        now = time.time_ns()
+        with self._lock:
+            self._pending.append((key, payload, now, publish_ns or now))
+
+    def metadata(self, name: str, data: dict[str, str]) -> None:
+        self.writer.add_metadata(name, data)
+
+    def attach(self, name: str, media_type: str, data: bytes) -> None:
+        now = time.time_ns()
+        self.writer.add_attachment(now, now, name, media_type, data)
+
+    def drain(self) -> int:
+        with self._lock:
+            batch, self._pending = self._pending, []
+        for key, payload, log_ns, pub_ns in batch:
+            kind = message_kind(key)
+            if kind is None:
+                continue
+            channel = self._channels.get(key)
+            if channel is None:
+                channel = self.writer.register_channel(key, "json", self._schemas[kind], {"message": kind})
+                self._channels[key] = channel
+                self._seq[key] = 0
+            self._seq[key] += 1
+            self.writer.add_message(channel, log_ns, payload, pub_ns, self._seq[key])
+            self.counts[key] = self.counts.get(key, 0) + 1
+        self.written += len(batch)
+        self._fh.flush()
+        return len(batch)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self.drain()
+        self.writer.finish()
+        self._fh.close()
+
+
+def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, ready: threading.Event | None = None,
+           stop: threading.Event | None = None, grace_s: float = 1.0, idle_timeout_s: float = 600.0) -> McapLog:
+    """Record run ``run`` until its master says stop (plus ``grace_s`` for the byes), the master
+    leaves, or ``stop`` is set."""
+    from cosim.transport import Bus
+
+    log = McapLog(out, run)
+    log.metadata("cosim", {"version": __version__, "run": run, "schema_version": str(schemas.SCHEMA_VERSION)})
+    if scenario_file is not None:
+        log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())
+    bus = Bus(run, conf)
+    finished = stop or threading.Event()
+    end_at: list[float] = []
+    saw_init = threading.Event()
+
+    def on_sample(key: str, payload: bytes, publish_ns: int | None) -> None:
+        log.add(key, payload, publish_ns)
+        if key.endswith("/master/stop"):
+            end_at.append(time.monotonic() + grace_s)
+        elif key.endswith("/init") and not saw_init.is_set():
+            saw_init.set()
+            try:
+                data = json.loads(payload)["scenario"]
+                log_meta.append({"name": str(data["scenario"]["name"]), "scenario": json.dumps(data)})
+            except (ValueError, KeyError, TypeError):
+                pass
+
+    log_meta: list[dict[str, str]] = []
+    bus.subscribe_raw(f"cosim/{run}/**", on_sample)
+    bus.watch_liveliness(f"cosim/{run}/master/alive/*",
+                         lambda key, alive: None if alive else end_at.append(time.monotonic() + grace_s))
+    deadline = time.monotonic() + 30.0
+    while bus.connected_peers() == 0 and time.monotonic() < deadline and not finished.is_set():
+        time.sleep(0.02)
+    time.sleep(0.1)  # let the subscription reach the peers before saying ready
+    if ready is not None:
+        ready.set()
+    last = time.monotonic()
+    try:
+        while not finished.is_set():
+            if log.drain():
+                last = time.monotonic()
+            if log_meta:
+                log.metadata("scenario", log_meta.pop())
+            now = time.monotonic()
+            if (end_at and now > min(end_at)) or now - last > idle_timeout_s:
+                break
+            finished.wait(0.05)
+    finally:
+        bus.close()
+        log.close()
+    return log
+
+
+def read_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """Every message of a (possibly truncated) MCAP file, in file order, with plain mcap."""
+    schemas_by_id: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    with open(path, "rb") as fh:
+        reader = StreamReader(fh, emit_chunks=False)
+        try:
+            for rec in reader.records:
+                if isinstance(rec, Schema):
+                    schemas_by_id[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    ch = channels[rec.channel_id]
+                    yield schemas_by_id.get(ch.schema_id), ch, rec
+        except (McapError, EOFError, ValueError, OSError):
+            return  # a truncated tail: everything before it was yielded
+
+
+def recover(src: str | Path, dst: str | Path) -> int:
+    """Rewrite the readable part of ``src`` as a valid, indexed MCAP file; returns the count."""
+    count = 0
+    with open(dst, "wb") as fh:
+        writer = Writer(fh, chunk_size=CHUNK_BYTES, compression=CompressionType.LZ4)
+        writer.start(profile="", library=f"cosim {__version__} (recovered)")
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        for schema, ch, msg in read_messages(src):
+            if ch.id not in channel_ids:
+                sid = 0
+                if schema is not None:
+                    if schema.id not in schema_ids:
+                        schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                    sid = schema_ids[schema.id]
+                channel_ids[ch.id] = writer.register_channel(ch.topic, ch.message_encoding, sid, dict(ch.metadata))
+            writer.add_message(channel_ids[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+            count += 1
+        writer.finish()
+    return count

@@ -1,0 +1,118 @@
+"""MCAP recording of a distributed run: every message, decodable from the file alone, and a
+killed recorder's file recovered."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import jsonschema
+from mcap.reader import make_reader
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = ROOT / "scenarios" / "short.toml"
+PY = sys.executable
+
+
+def launch(out: Path, *sets: str, timeout: float = 240) -> None:
+    cmd = [PY, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet"]
+    for kv in sets:
+        cmd += ["--set", kv]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    launch(out, "cosim.scheme=iterative", "cosim.macro_step_s=2e-4")
+    summary = json.loads((out / "summary.json").read_text())
+    run = summary["run"]
+    counts: Counter[str] = Counter()
+    with open(out / "run.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        info = reader.get_summary()
+        assert info is not None and info.statistics is not None
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = list(reader.iter_attachments())
+        seqs: dict[str, int] = {}
+        validators: dict[int, jsonschema.Draft202012Validator] = {}
+        for schema, channel, message in reader.iter_messages():
+            # decode with nothing but the file: JSON payload, JSON Schema from the file
+            assert schema is not None and schema.encoding == "jsonschema" and channel.message_encoding == "json"
+            body = json.loads(message.data)
+            if schema.id not in validators:
+                validators[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
+            validators[schema.id].validate(body)
+            assert body["run"] == run
+            counts[channel.topic.split("/", 2)[2]] += 1
+            assert message.sequence == seqs.get(channel.topic, 0) + 1
+            seqs[channel.topic] = message.sequence
+            assert message.publish_time <= message.log_time + 10**9
+    assert meta["cosim"]["run"] == run and meta["scenario"]["name"] == "short"
+    assert [a.name for a in attachments] == ["short.toml"] and attachments[0].data == SHORT.read_bytes()
+    # the protocol's expectation, iterations included
+    for name in ("robot", "workpiece"):
+        commands = summary["participants"][name]["bye"]["commands"]
+        assert commands > 2250  # iterations repeat steps
+        assert counts[f"{name}/step"] == commands and counts[f"{name}/result"] == commands
+        assert counts[f"{name}/init"] == counts[f"{name}/ready"] == counts[f"{name}/bye"] == 1
+        assert counts[f"{name}/announce"] >= 1
+    assert counts["master/stop"] == 1
+    assert sum(counts.values()) == info.statistics.message_count
+
+
+def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -> None:
+    from cosim.transport import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    mcap = tmp_path / "run.mcap"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = []
+    try:
+        sets = ["--set", "cosim.macro_step_s=1e-5", "--set", "cosim.scheme=gauss-seidel"]
+        procs.append(subprocess.Popen([PY, "-m", "master_node", str(SHORT), "--out", str(tmp_path / "out"),
+                                       "--run", "rec", "--listen", endpoint, "--quiet", *sets], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
+        rec = subprocess.Popen([PY, "-m", "cosim.cli", "record", "--run", "rec", "--connect", endpoint, "--out",
+                                str(mcap)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               start_new_session=True)
+        procs.append(rec)
+        assert rec.stdout is not None and rec.stdout.readline().startswith(b"recording")
+        for role in ("robot", "workpiece"):
+            procs.append(subprocess.Popen([PY, "-m", f"{role}_node", "--run", "rec", "--connect", endpoint], env=env,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True))
+        deadline = time.monotonic() + 120
+        while mcap.stat().st_size < 2_000_000:  # several chunks written
+            assert time.monotonic() < deadline, "recording did not grow"
+            time.sleep(0.1)
+        os.kill(rec.pid, signal.SIGKILL)
+        rec.wait(timeout=10)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=10)
+            if p.stdout:
+                p.stdout.close()
+    with open(mcap, "rb") as fh:
+        try:
+            unfinished = make_reader(fh).get_summary()
+        except Exception:  # noqa: BLE001 (any reader error means the same: no summary section)
+            unfinished = None
+    assert unfinished is None  # killed before finish: no footer, no index
+    proc = subprocess.run([PY, "-m", "cosim.cli", "recover", str(mcap)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    saved = int(proc.stdout.split()[1])
+    assert saved > 1000
+    with open(tmp_path / "run.recovered.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        stats = reader.get_summary().statistics  # type: ignore[union-attr]
+        assert stats is not None and stats.message_count == saved
+        assert sum(1 for _ in reader.iter_messages()) == saved
