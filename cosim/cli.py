@@ -288,6 +288,17 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from cosim import recording
+
+    src = Path(args.mcap)
+    if not src.is_file():
+        raise UserError(f"{src}: no such file")
+    files = recording.export_csv(src, args.csv)
+    print(f"exported {len(files)} channels from {src} -> {args.csv}")
+    return 0
+
+
 PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "workpiece": "workpiece_node"}
 
 
@@ -363,6 +374,10 @@ def build_parser() -> argparse.ArgumentParser:
     rv.add_argument("mcap")
     rv.add_argument("--out", help="output file (default NAME.recovered.mcap)")
     rv.set_defaults(func=cmd_recover)
+    ex = sub.add_parser("export", help="one CSV table per channel of an MCAP recording")
+    ex.add_argument("mcap")
+    ex.add_argument("--csv", required=True, help="output directory")
+    ex.set_defaults(func=cmd_export)
     for name in PROCESS_COMMANDS:
         sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",
                        add_help=False)

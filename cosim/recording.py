@@ -193,3 +193,64 @@ def recover(src: str | Path, dst: str | Path) -> int:
             count += 1
         writer.finish()
     return count
+
+
+FIELD_UNITS = {"t": "t_s", "h": "h_s", "work": "work_J", "compute_s": "compute_s"}
+
+
+def _port_names(ports: list[dict[str, Any]]) -> list[str]:
+    axes = "xyz"
+    names = []
+    for p in ports:
+        for k in range(p["size"]):
+            suffix = axes[k] if p["size"] == 3 else str(k)
+            names.append(f"{p['name']}_{suffix}_{p['unit'].replace('/', '_')}")
+    return names
+
+
+def export_csv(path: str | Path, out_dir: str | Path) -> list[Path]:
+    """One CSV per channel; columns are the schema's fields, arrays spread over one column per
+    component, named after the participant's announced ports and columns (with units)."""
+    import csv
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: dict[str, list[dict[str, Any]]] = {}
+    names: dict[str, dict[str, list[str]]] = {}
+    for _schema, channel, message in read_messages(path):
+        body = json.loads(message.data)
+        topic = channel.topic
+        participant = topic.split("/")[2]
+        if body.get("type") == "announce":
+            names[participant] = {"inputs": _port_names(body["inputs"]), "outputs": _port_names(body["outputs"]),
+                                  "observe": list(body["columns"])}
+        flat: dict[str, Any] = {"log_time_ns": message.log_time, "publish_time_ns": message.publish_time,
+                                "sequence": message.sequence}
+        labels = names.get(participant, {})
+        for key, value in body.items():
+            if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value):
+                cols = labels.get(key) if key in ("outputs", "observe") else None
+                for i, v in enumerate(value):
+                    flat[cols[i] if cols and i < len(cols) else f"{key}_{i}"] = v
+            elif isinstance(value, list) and value and all(isinstance(v, list) for v in value):  # input polynomial
+                cols = labels.get("inputs")
+                for i, row in enumerate(value):
+                    for j, v in enumerate(row):
+                        flat[f"inputs_s{i}_{cols[j] if cols and j < len(cols) else j}"] = v
+            elif isinstance(value, (dict, list)):
+                flat[key] = json.dumps(value)
+            else:
+                flat[FIELD_UNITS.get(key, key)] = value
+        rows.setdefault(topic, []).append(flat)
+    files = []
+    for topic, items in rows.items():
+        fields: list[str] = []
+        for item in items:
+            fields += [k for k in item if k not in fields]
+        target = out / ("_".join(topic.split("/")[2:]) + ".csv")
+        with open(target, "w", newline="", encoding="utf-8") as fh:
+            writer = csv.DictWriter(fh, fieldnames=fields)
+            writer.writeheader()
+            writer.writerows(items)
+        files.append(target)
+    return files

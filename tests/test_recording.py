@@ -65,6 +65,15 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
         assert counts[f"{name}/announce"] >= 1
     assert counts["master/stop"] == 1
     assert sum(counts.values()) == info.statistics.message_count
+    # export: one table per channel, columns named after the fields and ports, with units
+    proc = subprocess.run([PY, "-m", "cosim.cli", "export", str(out / "run.mcap"), "--csv", str(tmp_path / "csv")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    with open(tmp_path / "csv" / "robot_result.csv") as fh:
+        header = fh.readline().strip().split(",")
+        n_rows = sum(1 for _ in fh)
+    assert {"t_s", "position_x_m", "velocity_y_m_s", "work_J", "q1_m", "seq", "iteration"} <= set(header)
+    assert n_rows == counts["robot/result"]
 
 
 def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -> None:
