@@ -299,6 +299,73 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from cosim import liveview, recording
+
+    src = Path(args.mcap)
+    if not src.is_file():
+        raise UserError(f"{src}: no such file")
+    if not args.rerun:
+        raise UserError("replay: say where to: --rerun spawn | connect [URL] | save FILE.rrd | serve")
+    first = next(recording.read_messages(src), None)
+    run = first[1].topic.split("/")[1] if first else "replay"
+    try:
+        rec = liveview.open_stream(args.rerun, run, args.reference is not None)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    view = liveview.RerunView(rec, Path(args.reference) if args.reference else None)
+    start_wall = time.monotonic()
+    start_log: int | None = None
+    n = 0
+    for _schema, channel, message in recording.read_messages(src):
+        if args.speed > 0:
+            start_log = message.log_time if start_log is None else start_log
+            lag = (message.log_time - start_log) / 1e9 / args.speed - (time.monotonic() - start_wall)
+            if lag > 0:
+                time.sleep(lag)
+        view.feed(channel.topic, message.data)
+        n += 1
+    view.close()
+    rec.flush()
+    rec.disconnect()
+    print(f"replay: {n} messages, {view.steps} macro steps -> rerun {' '.join(args.rerun)}")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from cosim import liveview
+    from cosim.transport import Bus, check_run_id, config, endpoints
+
+    run = check_run_id(args.run)
+    rec = liveview.open_stream(args.rerun, run, args.reference is not None)
+    view = liveview.RerunView(rec, Path(args.reference) if args.reference else None)
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    bus = Bus(run, config("peer", endpoints(args.listen, "COSIM_LISTEN"),
+                          endpoints(args.connect, "COSIM_CONNECT") or ["tcp/127.0.0.1:7447"]))
+    lock = threading.Lock()
+
+    def on_sample(key: str, payload: bytes) -> None:
+        with lock:
+            view.feed(key, payload)
+        if view.closed:
+            done.set()
+
+    bus.subscribe(f"cosim/{run}/**", on_sample)
+    print(f"viewing run {run}", flush=True)
+    done.wait()
+    bus.close()
+    with lock:
+        view.close()
+    rec.flush()
+    rec.disconnect()
+    return 0
+
+
 PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "workpiece": "workpiece_node"}
 
 
@@ -378,6 +445,21 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("mcap")
     ex.add_argument("--csv", required=True, help="output directory")
     ex.set_defaults(func=cmd_export)
+    rp = sub.add_parser("replay", help="replay an MCAP recording (into Rerun)")
+    rp.add_argument("mcap")
+    rp.add_argument("--rerun", nargs="+", metavar="SINK", help="spawn | connect [URL] | save FILE.rrd | serve")
+    rp.add_argument("--speed", type=float, default=0.0, help="1 = as recorded, 2 = twice as fast, 0 = at once")
+    rp.add_argument("--reference", help="a cosim mono run directory: adds the eq. 1 error plots")
+    rp.set_defaults(func=cmd_replay)
+
+    vw = sub.add_parser("view", help="live Rerun view of a run (an observer on the bus)")
+    vw.add_argument("--run", required=True)
+    vw.add_argument("--rerun", nargs="+", required=True, metavar="SINK",
+                    help="spawn | connect [URL] | save FILE.rrd | serve")
+    vw.add_argument("--reference", help="a cosim mono run directory: adds the eq. 1 error plots")
+    vw.add_argument("--connect", action="append", help="endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
+    vw.add_argument("--listen", action="append", help="endpoint(s) to listen on (env COSIM_LISTEN)")
+    vw.set_defaults(func=cmd_view)
     for name in PROCESS_COMMANDS:
         sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",
                        add_help=False)

@@ -74,6 +74,27 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
         n_rows = sum(1 for _ in fh)
     assert {"t_s", "position_x_m", "velocity_y_m_s", "work_J", "q1_m", "seq", "iteration"} <= set(header)
     assert n_rows == counts["robot/result"]
+    # replay into a Rerun recording (the live view's code), inspected with the rerun CLI
+    mono = tmp_path / "mono"
+    assert subprocess.run([PY, "-m", "cosim.cli", "mono", str(SHORT), "--out", str(mono), "--quiet"],
+                          timeout=300).returncode == 0
+    rrd = tmp_path / "run.rrd"
+    proc = subprocess.run([PY, "-m", "cosim.cli", "replay", str(out / "run.mcap"), "--rerun", "save", str(rrd),
+                           "--reference", str(mono)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "2250 macro steps" in proc.stdout
+    env = dict(os.environ, RERUN_ANALYTICS="0")
+    listing = subprocess.run(["rerun", "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=120,
+                             env=env).stdout
+    rows: dict[str, int] = {}
+    for line in listing.splitlines():
+        if line.startswith("Chunk(") and " - /" in line:
+            entity = line.split(" - ")[1].strip()
+            rows[entity] = rows.get(entity, 0) + int(line.split(" with ")[1].split(" rows")[0])
+    for entity in ("/fig4_workpiece_displacement/x_q7", "/fig6_robot_deflection/y_q2", "/fig7_robot_acceleration/x",
+                   "/figs8_11_eq1_error/workpiece_x_q7", "/dofs/q9", "/coupling/iterations", "/cutting_force/y"):
+        assert rows.get(entity) == 2250, (entity, rows.get(entity))
+    assert "/world/workpiece_block" in rows
 
 
 def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -> None:

@@ -1,0 +1,193 @@
+"""Rerun view of a run, as an observer: fed with bus messages, live (``cosim view``) or from an
+MCAP recording (``cosim replay --rerun``); the same code serves both.
+
+Each accepted macro step (the last result of a step, known when the next step starts) becomes
+one row of column buffers; rows go to Rerun in batches with ``send_columns`` (one call per entity
+per batch, not one per value), so the view keeps up with h = 1e-5 s runs. Plots are named after
+the paper's figures; a blueprint lays them out, beside a 3D view of block and tool path.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from cosim import codec, timeseries
+
+BATCH = 4096
+
+# entity path -> time-series column, in the paper's numbering and naming
+PLOTS: dict[str, str] = {
+    "fig4_workpiece_displacement/x_q7": "q7_m", "fig4_workpiece_displacement/y_q8": "q8_m",
+    "fig6_robot_deflection/x_q1": "q1_m", "fig6_robot_deflection/y_q2": "q2_m",
+    "dofs/q1": "q1_m", "dofs/q2": "q2_m", "dofs/q3": "q3_m", "dofs/q4": "q4_m", "dofs/q5": "q5_m",
+    "dofs/q6": "q6_m", "dofs/q7": "q7_m", "dofs/q8": "q8_m", "dofs/q9": "q9_m",
+    "tool_tip/x": "tip_x_m", "tool_tip/y": "tip_y_m", "tool_tip/z": "tip_z_m",
+    "cutting_force/x": "fcut_x_N", "cutting_force/y": "fcut_y_N", "cutting_force/z": "fcut_z_N",
+    "coupling_force/x": "f_x_N", "coupling_force/y": "f_y_N", "coupling_force/z": "f_z_N",
+}
+
+
+def blueprint(with_reference: bool) -> rrb.Blueprint:
+    plots = [
+        rrb.TimeSeriesView(origin="/fig4_workpiece_displacement", name="Fig. 4: workpiece x/y displacement [m]"),
+        rrb.TimeSeriesView(origin="/fig6_robot_deflection", name="Fig. 6: robot x/y deflection [m]"),
+        rrb.TimeSeriesView(origin="/fig7_robot_acceleration", name="Fig. 7: robot acceleration along x [m/s^2]"),
+        rrb.TimeSeriesView(origin="/cutting_force", name="Cutting force on the tool [N]"),
+        rrb.TimeSeriesView(origin="/coupling", name="Coupling: iterations per step, residual"),
+    ]
+    if with_reference:
+        plots.insert(3, rrb.TimeSeriesView(origin="/figs8_11_eq1_error", name="Figs. 8-11: eq. 1 error [m]"))
+    return rrb.Blueprint(rrb.Horizontal(rrb.Grid(*plots), rrb.Vertical(
+        rrb.Spatial3DView(origin="/world", name="Tool path and workpiece block [m]"),
+        rrb.TimeSeriesView(origin="/dofs", name="The nine dofs q1-q9 [m]"),
+        rrb.TimeSeriesView(origin="/tool_tip", name="Tool deflection [m]"),
+    ), column_shares=[2, 1]))
+
+
+def open_stream(sink: list[str], run: str, with_reference: bool) -> rr.RecordingStream:
+    """``sink``: ["spawn"], ["connect", URL], ["save", FILE] or ["serve"]."""
+    rec = rr.RecordingStream("cosim", recording_id=run)
+    kind = sink[0]
+    if kind == "save":
+        rec.save(sink[1])
+    elif kind == "connect":
+        rec.connect_grpc(sink[1]) if len(sink) > 1 else rec.connect_grpc()
+    elif kind == "spawn":
+        rec.spawn()
+    elif kind == "serve":
+        rec.serve_grpc()
+    else:
+        raise ValueError(f"--rerun {kind}: expected spawn, connect [URL], save FILE or serve")
+    rec.send_blueprint(blueprint(with_reference))
+    return rec
+
+
+class RerunView:
+    def __init__(self, rec: rr.RecordingStream, reference: Path | None = None) -> None:
+        self.rec = rec
+        self.columns: dict[str, tuple[str, ...]] = {}  # participant -> its observed columns
+        self.last: dict[str, Any] = {}  # participant -> latest result of the current step
+        self.iterations: dict[str, int] = {}
+        self.prev_outputs: dict[str, np.ndarray] = {}
+        self.residual: dict[str, float] = {}
+        self.rows: list[np.ndarray] = []
+        self.row = np.full(len(timeseries.NAMES), np.nan)
+        self.buffers: dict[str, list[float]] = {"t": [], "iterations": [], "residual": []}
+        self.reference = timeseries.read(reference) if reference is not None else None
+        self.block_logged = False
+        self.steps = 0
+        self.pending: set[str] = set()
+        self.closed = False
+
+    def feed(self, key: str, payload: bytes) -> None:
+        kind = key.rsplit("/", 1)[-1]
+        if kind == "announce":
+            try:
+                ann = codec.decode("announce", payload)
+            except codec.DecodeError:
+                return
+            self.columns[ann.name] = tuple(ann.columns)
+        elif kind == "init" and not self.block_logged:
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                self._log_block(json.loads(payload)["scenario"])
+        elif kind == "result":
+            try:
+                res = codec.decode("result", payload)
+            except codec.DecodeError:
+                return
+            prev = self.last.get(res.name)
+            if prev is not None and res.step != prev.step:
+                self._accept(res.name, prev)
+            if prev is not None and res.step == prev.step:
+                self.iterations[res.name] = self.iterations.get(res.name, 1) + 1
+                change = np.abs(np.asarray(res.outputs) - np.asarray(prev.outputs))
+                self.residual[res.name] = float(change.max())
+            else:
+                self.iterations[res.name] = 1
+                self.residual[res.name] = 0.0
+            self.last[res.name] = res
+        elif kind == "stop":
+            self.close()
+
+    def _accept(self, name: str, res: Any) -> None:
+        cols = self.columns.get(name, ())
+        for col, value in zip(cols, res.observe, strict=False):
+            self.row[timeseries.INDEX[col]] = value
+        self.row[0] = res.t
+        self.pending.add(name)
+        if self.pending >= set(self.columns) and self.columns:
+            self.rows.append(self.row.copy())
+            self.buffers["t"].append(res.t)
+            self.buffers["iterations"].append(float(max(self.iterations.values(), default=1)))
+            self.buffers["residual"].append(float(max(self.residual.values(), default=0.0)))
+            self.pending = set()
+            if len(self.rows) >= BATCH:
+                self.flush()
+
+    def _log_block(self, sc: dict[str, Any]) -> None:
+        wp, cut, tool = sc["workpiece"], sc["cutting"], sc["tool"]
+        radius = tool["diameter_mm"] * 0.5e-3
+        face = radius - cut["radial_depth_mm"] * 1e-3
+        width = wp["width_mm"] * 1e-3
+        length = wp["length_mm"] * 1e-3
+        y0 = face if cut["mode"] == "up" else -face - width
+        ap = cut["axial_depth_mm"] * 1e-3
+        self.rec.log("world/workpiece_block", rr.Boxes3D(mins=[[0.0, y0, 0.0]], sizes=[[length, width, ap]],
+                                                         colors=[[150, 150, 160, 120]]), static=True)
+        self.rec.log("world/tool", rr.Cylinders3D(lengths=[ap * 2], radii=[radius], centers=[[0.0, 0.0, ap]],
+                                                  colors=[[220, 120, 40]]), static=True)
+        self.block_logged = True
+
+    def flush(self) -> None:
+        if not self.rows:
+            return
+        data = np.array(self.rows)
+        t = np.array(self.buffers["t"])
+        times = [rr.TimeColumn("sim_time", duration=t)]
+        for entity, col in PLOTS.items():
+            self.rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=data[:, timeseries.INDEX[col]]))
+        vx = data[:, timeseries.INDEX["vr_x_m_s"]]
+        if len(t) > 1:
+            acc = np.gradient(vx, t)
+            self.rec.send_columns("fig7_robot_acceleration/x", indexes=times, columns=rr.Scalars.columns(scalars=acc))
+        self.rec.send_columns("coupling/iterations", indexes=times,
+                              columns=rr.Scalars.columns(scalars=np.array(self.buffers["iterations"])))
+        self.rec.send_columns("coupling/residual", indexes=times,
+                              columns=rr.Scalars.columns(scalars=np.array(self.buffers["residual"])))
+        if self.reference is not None:
+            ref = self.reference
+            idx = np.searchsorted(ref["t_s"], t - 1e-12)
+            idx = np.clip(idx, 0, len(ref) - 1)
+            for q, label in (("q7_m", "workpiece_x_q7"), ("q8_m", "workpiece_y_q8"), ("q1_m", "robot_x_q1"),
+                             ("q2_m", "robot_y_q2")):
+                err = data[:, timeseries.INDEX[q]] - ref[q][idx]
+                self.rec.send_columns(f"figs8_11_eq1_error/{label}", indexes=times,
+                                      columns=rr.Scalars.columns(scalars=err))
+        # tool path in the workpiece frame, one point in a hundred
+        x = data[::100, timeseries.INDEX["q4_m"]] + data[::100, timeseries.INDEX["q1_m"]]
+        pts = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
+        if len(pts) and np.all(np.isfinite(pts)):
+            self.rec.log(f"world/tool_path/{self.steps}", rr.Points3D(pts, radii=2e-4, colors=[[220, 120, 40]]))
+        self.steps += len(self.rows)
+        self.rows = []
+        for buf in self.buffers.values():
+            buf.clear()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for name, res in list(self.last.items()):
+            self._accept(name, res)
+        self.last.clear()
+        self.flush()
+
+
+__all__ = ["RerunView", "open_stream", "blueprint"]
