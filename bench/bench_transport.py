@@ -77,17 +77,17 @@ def zenoh_rtt(n: int = 3000) -> dict[str, float]:
     return {"median_us": times[n // 2] * 1e6, "p99_us": times[int(n * 0.99)] * 1e6}
 
 
-def distributed(scheme: str, h: float, duration: float) -> dict[str, float]:
+def distributed(scheme: str, h: float, duration: float, record: bool = True) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "cosim.cli", "launch", str(ROOT / "scenarios" / "short.toml"), "--out", str(out),
                "--quiet", "--set", f"cosim.scheme={scheme}", "--set", f"cosim.macro_step_s={h}", "--set",
-               f"scenario.duration_s={duration}"]
+               f"scenario.duration_s={duration}"] + ([] if record else ["--no-record"])
         subprocess.run(cmd, check=True, capture_output=True, timeout=900)
         s = json.loads((out / "summary.json").read_text())
     steps = s["rows"] - 1
     compute = sum(p["compute_s"] for p in s["participants"].values())
-    return {"scheme": scheme, "h": h, "macro_steps": steps, "stepping_s": s["wall_time_s"],
+    return {"scheme": scheme, "h": h, "record": record, "macro_steps": steps, "stepping_s": s["wall_time_s"],
             "per_step_us": 1e6 * s["wall_time_s"] / steps, "models_us_per_step": 1e6 * compute / steps,
             "mean_iterations": s["mean_iterations"]}
 
@@ -101,16 +101,19 @@ def main() -> None:
     rtt = zenoh_rtt()
     print(f"zenoh round trip, two processes on loopback: median {rtt['median_us']:.0f} us, p99 {rtt['p99_us']:.0f} us",
           flush=True)
-    rows = [distributed(s, 1e-4, 0.45) for s in ("jacobi", "gauss-seidel", "iterative")]
+    rows = [distributed(s, 1e-4, 0.45, record) for s in ("jacobi", "gauss-seidel", "iterative")
+            for record in (False, True)]
     lines = [f"Transport, {datetime.now(UTC):%Y-%m-%d}, {platform.node()}, `python bench/bench_transport.py`", "",
              f"- codec, encode + decode of a step message: {c:.2f} us",
              f"- Zenoh round trip between two processes (loopback): median {rtt['median_us']:.0f} us, "
              f"p99 {rtt['p99_us']:.0f} us", "",
-             "| scheme (3 processes, short scenario, h = 1e-4 s) | per macro step [us] | of which models [us] | "
-             "iterations/step |", "|---|---|---|---|"]
+             "| scheme (3 processes, short scenario, h = 1e-4 s) | MCAP recorder | per macro step [us] | "
+             "of which models [us] | iterations/step |", "|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['scheme']} | {r['per_step_us']:.0f} | {r['models_us_per_step']:.0f} | "
-                     f"{r['mean_iterations']:.2f} |")
+        lines.append(f"| {r['scheme']} | {'on' if r['record'] else 'off'} | {r['per_step_us']:.0f} | "
+                     f"{r['models_us_per_step']:.0f} | {r['mean_iterations']:.2f} |")
+    for off, on in zip(rows[::2], rows[1::2], strict=True):
+        lines.append(f"\nrecording overhead, {off['scheme']}: {100 * (on['per_step_us'] / off['per_step_us'] - 1):+.0f} %")
     print("\n".join(lines))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

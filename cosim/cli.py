@@ -204,21 +204,13 @@ def cmd_launch(args: argparse.Namespace) -> int:
     logs.mkdir(parents=True, exist_ok=True)
     sets = [item for kv in args.set for item in ("--set", kv)]
     master_cmd = [sys.executable, "-m", "master_node", str(args.scenario), "--out", str(out), "--run", run,
-                  "--listen", endpoint, *sets] + (["--quiet"] if args.quiet else [])
+                  "--listen", endpoint, *sets] + (["--quiet"] if args.quiet else []) + \
+        ([] if args.no_record else ["--record", str(out / "run.mcap")])
     procs: dict[str, subprocess.Popen[bytes]] = {}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
     try:
         procs["master"] = subprocess.Popen(master_cmd, env=env)
-        if not args.no_record:
-            mcap_path = out / "run.mcap"
-            procs["recorder"] = subprocess.Popen(
-                [sys.executable, "-m", "cosim.cli", "record", "--run", run, "--connect", endpoint, "--out",
-                 str(mcap_path), "--scenario", str(args.scenario)], env=env, stdout=subprocess.PIPE,
-                stderr=subprocess.STDOUT)
-            line = procs["recorder"].stdout.readline() if procs["recorder"].stdout else b""
-            if not line.startswith(b"recording"):
-                raise UserError(f"launch: the recorder did not start: {line.decode(errors='replace').strip()}")
         for role in ("robot", "workpiece"):
             with open(logs / f"{role}.log", "wb") as log_file:
                 procs[role] = subprocess.Popen([sys.executable, "-m", f"{role}_node", "--run", run, "--connect",

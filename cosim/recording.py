@@ -100,6 +100,33 @@ class McapLog:
         self._fh.close()
 
 
+class RecorderThread:
+    """Records what one process's bus sends and receives, drained to MCAP by a thread in batches
+    (the master sees every message of the protocol: it is the hub)."""
+
+    def __init__(self, bus: Any, path: Path, scenario_file: Path | None, scenario: dict[str, Any] | None) -> None:
+        self.log = McapLog(path, bus.run)
+        self.log.metadata("cosim", {"version": __version__, "run": bus.run,
+                                    "schema_version": str(schemas.SCHEMA_VERSION)})
+        if scenario is not None:
+            self.log.metadata("scenario", {"name": str(scenario["scenario"]["name"]), "scenario": json.dumps(scenario)})
+        if scenario_file is not None:
+            self.log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
+        bus.tap = self.log.add
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.05):
+            self.log.drain()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+        self.log.close()
+
+
 def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, ready: threading.Event | None = None,
            stop: threading.Event | None = None, grace_s: float = 1.0, idle_timeout_s: float = 600.0) -> McapLog:
     """Record run ``run`` until its master says stop (plus ``grace_s`` for the byes), the master

@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"))
     ap.add_argument("--step-timeout", type=float, default=1.0, help="seconds a participant has for one step")
     ap.add_argument("--init-timeout", type=float, default=120.0, help="seconds to wait for participants to join")
+    ap.add_argument("--record", help="record every message of the run to this MCAP file")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s master: %(message)s", stream=sys.stderr)
@@ -115,6 +116,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     write_run_dir(out, sc)
+    recorder = None
+    if args.record:
+        from cosim.recording import RecorderThread
+
+        recorder = RecorderThread(bus, Path(args.record), Path(args.scenario), sc.data)
     proxies: dict[str, RemoteParticipant] = {}
     status, reason, code = "error", "", 1
     result = None
@@ -150,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
             stats = {name: p.collect_bye(deadline) for name, p in proxies.items()}
         finally:
             bus.close()
+            if recorder is not None:
+                recorder.close()
     wall = time.perf_counter() - start
     summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
     summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3),
