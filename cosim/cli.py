@@ -272,8 +272,10 @@ def cmd_recover(args: argparse.Namespace) -> int:
     from cosim import recording
 
     src = Path(args.mcap)
-    if not src.is_file():
-        raise UserError(f"{src}: no such file")
+    try:
+        recording.check_recording(src)
+    except recording.RecordingError as exc:
+        raise UserError(str(exc)) from None
     dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
     n = recording.recover(src, dst)
     print(f"recovered {n} messages from {src} -> {dst}")
@@ -284,8 +286,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     from cosim import recording
 
     src = Path(args.mcap)
-    if not src.is_file():
-        raise UserError(f"{src}: no such file")
+    try:
+        recording.check_recording(src)
+    except recording.RecordingError as exc:
+        raise UserError(str(exc)) from None
     files = recording.export_csv(src, args.csv)
     print(f"exported {len(files)} channels from {src} -> {args.csv}")
     return 0
@@ -295,12 +299,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from cosim import liveview, recording
 
     src = Path(args.mcap)
-    if not src.is_file():
-        raise UserError(f"{src}: no such file")
+    try:
+        run = recording.check_recording(src)
+    except recording.RecordingError as exc:
+        raise UserError(str(exc)) from None
     if not args.rerun:
         raise UserError("replay: say where to: --rerun spawn | connect [URL] | save FILE.rrd | serve")
-    first = next(recording.read_messages(src), None)
-    run = first[1].topic.split("/")[1] if first else "replay"
     try:
         rec = liveview.open_stream(args.rerun, run, args.reference is not None)
     except ValueError as exc:

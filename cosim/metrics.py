@@ -42,12 +42,17 @@ class Run:
     @staticmethod
     def open(path: str | Path) -> Run:
         p = Path(path)
+        if not p.is_dir():
+            raise CompareError(f"{p}: not a run directory (compare reads the directories cosim mono, run and "
+                               "launch write)")
         try:
             summary = json.loads((p / "summary.json").read_text())
             scenario = json.loads((p / "scenario.json").read_text())
             series = timeseries.read(p)
         except FileNotFoundError as exc:
             raise CompareError(f"{p}: not a run directory (missing {Path(exc.filename).name})") from None
+        except ValueError as exc:
+            raise CompareError(f"{p}: unreadable run ({exc})") from None
         return Run(p, summary, scenario, series)
 
     @property

@@ -16,6 +16,7 @@ one.
 from __future__ import annotations
 
 import json
+import struct
 import threading
 import time
 from collections.abc import Iterator
@@ -181,6 +182,30 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     return log
 
 
+MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecordingError(ValueError):
+    """A file that is not a cosim recording: one line, exit code 2."""
+
+
+def check_recording(path: str | Path) -> str:
+    """The run id of a cosim MCAP recording; :class:`RecordingError` for anything else."""
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"{p}: no such file")
+    with open(p, "rb") as fh:
+        head = fh.read(len(MAGIC))
+    if len(head) == 0:
+        raise RecordingError(f"{p}: empty file, expected an MCAP recording")
+    if head != MAGIC:
+        raise RecordingError(f"{p}: not an MCAP file (it does not start with the MCAP magic bytes)")
+    for _schema, channel, _msg in read_messages(p):
+        if message_kind(channel.topic) is not None:
+            return channel.topic.split("/")[1]
+    raise RecordingError(f"{p}: no cosim messages in it (expected channels cosim/<run>/<participant>/<message>)")
+
+
 def read_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel, Message]]:
     """Every message of a (possibly truncated) MCAP file, in file order, with plain mcap."""
     schemas_by_id: dict[int, Schema] = {}
@@ -196,7 +221,7 @@ def read_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel, Me
                 elif isinstance(rec, Message) and rec.channel_id in channels:
                     ch = channels[rec.channel_id]
                     yield schemas_by_id.get(ch.schema_id), ch, rec
-        except (McapError, EOFError, ValueError, OSError):
+        except (McapError, EOFError, ValueError, OSError, struct.error):
             return  # a truncated tail: everything before it was yielded
 
 

@@ -146,3 +146,80 @@ def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -
         stats = reader.get_summary().statistics  # type: ignore[union-attr]
         assert stats is not None and stats.message_count == saved
         assert sum(1 for _ in reader.iter_messages()) == saved
+
+
+def test_kill_9_of_the_master_then_recover_keeps_every_complete_chunk(tmp_path: Path) -> None:
+    from cosim.transport import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    mcap = tmp_path / "run.mcap"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = []
+    try:
+        master = subprocess.Popen([PY, "-m", "master_node", str(SHORT), "--out", str(tmp_path / "out"), "--run", "km",
+                                   "--listen", endpoint, "--quiet", "--record", str(mcap), "--set",
+                                   "cosim.macro_step_s=1e-5", "--set", "cosim.scheme=gauss-seidel"], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        procs.append(master)
+        for role in ("robot", "workpiece"):
+            procs.append(subprocess.Popen([PY, "-m", f"{role}_node", "--run", "km", "--connect", endpoint], env=env,
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True))
+        deadline = time.monotonic() + 120
+        while not mcap.exists() or mcap.stat().st_size < 1_500_000:
+            assert time.monotonic() < deadline, "recording did not grow"
+            time.sleep(0.1)
+        os.kill(master.pid, signal.SIGKILL)
+        master.wait(timeout=10)
+        for p in procs[1:]:
+            assert p.wait(timeout=20) == 1  # the participants see the master leave
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=10)
+    proc = subprocess.run([PY, "-m", "cosim.cli", "recover", str(mcap)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    saved = int(proc.stdout.split()[1])
+    steps: dict[str, list[int]] = {"robot": [], "workpiece": []}
+    with open(tmp_path / "run.recovered.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        n = 0
+        checks: dict[int, jsonschema.Draft202012Validator] = {}
+        for schema, _channel, message in reader.iter_messages():
+            body = json.loads(message.data)
+            if schema.id not in checks:
+                checks[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
+            checks[schema.id].validate(body)
+            if body["type"] == "step":
+                steps[body["name"]].append(body["step"])
+            n += 1
+    assert n == saved
+    for name, got in steps.items():
+        # every step command from the first up to the last complete chunk, none missing
+        assert len(got) > 1000 and got == list(range(len(got))), name
+
+
+def test_bad_recordings_give_one_line_and_exit_2(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    text = tmp_path / "text.mcap"
+    text.write_text("not an mcap file\n")
+    truncated = tmp_path / "truncated.mcap"
+    truncated.write_bytes(b"\x89MCAP0\r\n\x01\x02")
+    foreign = tmp_path / "foreign.mcap"
+    with open(foreign, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        ch = w.register_channel("/camera/image", "raw", 0)
+        w.add_message(ch, 1, b"pixels", 1)
+        w.finish()
+    for path in (empty, text, truncated, foreign, tmp_path / "missing.mcap"):
+        for args in (["replay", str(path), "--rerun", "save", str(tmp_path / "x.rrd")],
+                     ["export", str(path), "--csv", str(tmp_path / "csv")], ["recover", str(path)],
+                     ["compare", str(path), str(path)]):
+            proc = subprocess.run([PY, "-m", "cosim.cli", *args], capture_output=True, text=True, timeout=60)
+            assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
+            assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, (args, proc.stderr)
