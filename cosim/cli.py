@@ -290,8 +290,14 @@ def cmd_export(args: argparse.Namespace) -> int:
         recording.check_recording(src)
     except recording.RecordingError as exc:
         raise UserError(str(exc)) from None
-    files = recording.export_csv(src, args.csv)
-    print(f"exported {len(files)} channels from {src} -> {args.csv}")
+    if not args.csv and not args.parquet:
+        raise UserError("export: say where to: --csv DIR and/or --parquet DIR")
+    files = []
+    if args.csv:
+        files += recording.export_csv(src, args.csv)
+    if args.parquet:
+        files += recording.export_csv(src, args.parquet, parquet=True)
+    print(f"exported {len(files)} tables from {src} -> {', '.join(d for d in (args.csv, args.parquet) if d)}")
     return 0
 
 
@@ -303,8 +309,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
         run = recording.check_recording(src)
     except recording.RecordingError as exc:
         raise UserError(str(exc)) from None
+    if args.redrive:
+        return _redrive(src, args)
+    if args.bus:
+        return _republish(src, run, args)
     if not args.rerun:
-        raise UserError("replay: say where to: --rerun spawn | connect [URL] | save FILE.rrd | serve")
+        raise UserError("replay: say where to: --rerun spawn | connect [URL] | save FILE.rrd | serve, --bus, "
+                        "or --redrive robot|workpiece")
     try:
         rec = liveview.open_stream(args.rerun, run, args.reference is not None)
     except ValueError as exc:
@@ -325,6 +336,57 @@ def cmd_replay(args: argparse.Namespace) -> int:
     rec.flush()
     rec.disconnect()
     print(f"replay: {n} messages, {view.steps} macro steps -> rerun {' '.join(args.rerun)}")
+    return 0
+
+
+def _redrive(src: Path, args: argparse.Namespace) -> int:
+    from cosim import recording
+
+    try:
+        result = recording.redrive(src, args.redrive, args.set)
+    except recording.RecordingError as exc:
+        raise UserError(str(exc)) from None
+    out = Path(args.json) if args.json else src.with_name(f"{src.stem}.redrive-{args.redrive}.json")
+    write_json(out, result)
+    verdict = "bit for bit" if result["identical"] == result["compared"] else \
+        f"{result['compared'] - result['identical']} differ, max |difference| {result['max_abs_diff']:.3e}"
+    print(f"redrive {args.redrive}: {result['compared']} recorded results compared, {result['identical']} identical "
+          f"({verdict}) -> {out}")
+    return 0
+
+
+def _republish(src: Path, run: str, args: argparse.Namespace) -> int:
+    import uuid
+
+    from cosim import codec, recording
+    from cosim.transport import Bus, check_run_id, config, endpoints
+
+    new_run = check_run_id(args.new_run) if args.new_run else f"replay-{uuid.uuid4().hex[:8]}"
+    connect = endpoints(args.connect, "COSIM_CONNECT")
+    bus = Bus(new_run, config("peer", endpoints(args.listen, "COSIM_LISTEN"), connect or ["tcp/127.0.0.1:7447"]))
+    n = 0
+    try:
+        time.sleep(0.5)  # let the session meet its peers before publishing
+        start_wall = time.monotonic()
+        start_log: int | None = None
+        for _schema, channel, message in recording.read_messages(src):
+            kind = recording.message_kind(channel.topic)
+            if kind is None:
+                continue
+            msg = codec.decode(kind, message.data)
+            msg.run = new_run
+            if args.speed > 0:
+                start_log = message.log_time if start_log is None else start_log
+                lag = (message.log_time - start_log) / 1e9 / args.speed - (time.monotonic() - start_wall)
+                if lag > 0:
+                    time.sleep(lag)
+            participant = channel.topic.split("/")[2]
+            bus.put(bus.key(participant, kind), codec.encode(msg))
+            n += 1
+        time.sleep(0.5)
+    finally:
+        bus.close()
+    print(f"replay: {n} messages of run {run} republished as run {new_run}")
     return 0
 
 
@@ -439,13 +501,23 @@ def build_parser() -> argparse.ArgumentParser:
     rv.set_defaults(func=cmd_recover)
     ex = sub.add_parser("export", help="one CSV table per channel of an MCAP recording")
     ex.add_argument("mcap")
-    ex.add_argument("--csv", required=True, help="output directory")
+    ex.add_argument("--csv", help="output directory for CSV tables")
+    ex.add_argument("--parquet", help="output directory for Parquet tables")
     ex.set_defaults(func=cmd_export)
     rp = sub.add_parser("replay", help="replay an MCAP recording (into Rerun)")
     rp.add_argument("mcap")
     rp.add_argument("--rerun", nargs="+", metavar="SINK", help="spawn | connect [URL] | save FILE.rrd | serve")
     rp.add_argument("--speed", type=float, default=0.0, help="1 = as recorded, 2 = twice as fast, 0 = at once")
     rp.add_argument("--reference", help="a cosim mono run directory: adds the eq. 1 error plots")
+    rp.add_argument("--bus", action="store_true", help="republish the recorded messages on Zenoh under a new run id")
+    rp.add_argument("--new-run", help="run id for --bus (default: a new one)")
+    rp.add_argument("--connect", action="append", help="with --bus: endpoint(s) (default tcp/127.0.0.1:7447)")
+    rp.add_argument("--listen", action="append", help="with --bus: endpoint(s) to listen on")
+    rp.add_argument("--redrive", choices=("robot", "workpiece"),
+                    help="run this subsystem fresh against the other's recorded outputs and compare")
+    rp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="with --redrive: change the re-driven model's scenario")
+    rp.add_argument("--json", help="with --redrive: where to write the per-step comparison")
     rp.set_defaults(func=cmd_replay)
 
     vw = sub.add_parser("view", help="live Rerun view of a run (an observer on the bus)")

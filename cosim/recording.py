@@ -260,9 +260,9 @@ def _port_names(ports: list[dict[str, Any]]) -> list[str]:
     return names
 
 
-def export_csv(path: str | Path, out_dir: str | Path) -> list[Path]:
-    """One CSV per channel; columns are the schema's fields, arrays spread over one column per
-    component, named after the participant's announced ports and columns (with units)."""
+def export_csv(path: str | Path, out_dir: str | Path, parquet: bool = False) -> list[Path]:
+    """One CSV (or Parquet) table per channel; columns are the schema's fields, arrays spread over
+    one column per component, named after the participant's announced ports and columns (units)."""
     import csv
 
     out = Path(out_dir)
@@ -299,10 +299,79 @@ def export_csv(path: str | Path, out_dir: str | Path) -> list[Path]:
         fields: list[str] = []
         for item in items:
             fields += [k for k in item if k not in fields]
-        target = out / ("_".join(topic.split("/")[2:]) + ".csv")
-        with open(target, "w", newline="", encoding="utf-8") as fh:
-            writer = csv.DictWriter(fh, fieldnames=fields)
-            writer.writeheader()
-            writer.writerows(items)
+        stem = "_".join(topic.split("/")[2:])
+        if parquet:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            target = out / f"{stem}.parquet"
+            pq.write_table(pa.Table.from_pylist([{k: item.get(k) for k in fields} for item in items]), target)
+        else:
+            target = out / f"{stem}.csv"
+            with open(target, "w", newline="", encoding="utf-8") as fh:
+                writer = csv.DictWriter(fh, fieldnames=fields)
+                writer.writeheader()
+                writer.writerows(items)
         files.append(target)
     return files
+
+
+def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
+            factories: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run one subsystem fresh against the other's recorded outputs: the recorded init and step
+    commands (inputs, save/restore flags, in order) go to a new model built from the recorded
+    scenario (plus ``overrides``); its outputs are compared with the recorded results.
+
+    Returns per-command differences and a summary; identical models give identical bits."""
+    import numpy as np
+
+    from cosim import codec
+    from cosim.scenario import Scenario, validate
+
+    init = None
+    commands: list[Any] = []
+    recorded: dict[int, Any] = {}
+    for _schema, channel, message in read_messages(path):
+        parts = channel.topic.split("/")
+        if len(parts) != 4 or parts[2] != role:
+            continue
+        try:
+            if parts[3] == "init" and init is None:
+                init = codec.decode("init", message.data)
+            elif parts[3] == "step":
+                commands.append(codec.decode("step", message.data))
+            elif parts[3] == "result":
+                res = codec.decode("result", message.data)
+                recorded[res.seq] = res
+        except codec.DecodeError:
+            continue
+    if init is None:
+        raise RecordingError(f"{path}: no init message for {role!r}; recorded participants are the ones to redrive")
+    sc = Scenario(validate(init.scenario, "recording"), source=str(path))
+    if overrides:
+        sc = sc.with_overrides(overrides)
+    if factories is None:
+        from master_node.harness import load_participant
+
+        model = load_participant(role, sc)
+    else:
+        model = factories[role](sc)
+    model.initial_outputs(None if init.u0 is None else np.asarray(init.u0, dtype=np.float64))
+    rows = []
+    for cmd in commands:
+        if cmd.restore:
+            model.restore()
+        if cmd.save:
+            model.save()
+        y = model.step(cmd.micro_index, cmd.n_micro, np.asarray(cmd.inputs, dtype=np.float64))
+        ref = recorded.get(cmd.seq)
+        if ref is None:
+            continue
+        diff = np.abs(y - np.asarray(ref.outputs, dtype=np.float64))
+        rows.append({"seq": cmd.seq, "step": cmd.step, "iteration": cmd.iteration, "t_s": ref.t,
+                     "identical": bool(np.array_equal(y, np.asarray(ref.outputs, dtype=np.float64))),
+                     "max_abs_diff": float(diff.max()) if diff.size else 0.0})
+    model.close()
+    return {"role": role, "overrides": list(overrides or []), "commands": len(commands), "compared": len(rows),
+            "identical": sum(r["identical"] for r in rows),
+            "max_abs_diff": max((r["max_abs_diff"] for r in rows), default=0.0), "per_command": rows}

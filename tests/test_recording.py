@@ -66,9 +66,13 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
     assert counts["master/stop"] == 1
     assert sum(counts.values()) == info.statistics.message_count
     # export: one table per channel, columns named after the fields and ports, with units
-    proc = subprocess.run([PY, "-m", "cosim.cli", "export", str(out / "run.mcap"), "--csv", str(tmp_path / "csv")],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([PY, "-m", "cosim.cli", "export", str(out / "run.mcap"), "--csv", str(tmp_path / "csv"),
+                           "--parquet", str(tmp_path / "pq")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(tmp_path / "pq" / "workpiece_result.parquet")
+    assert table.num_rows == counts["workpiece/result"] and "fcut_y_N" in table.column_names
     with open(tmp_path / "csv" / "robot_result.csv") as fh:
         header = fh.readline().strip().split(",")
         n_rows = sum(1 for _ in fh)
@@ -95,6 +99,31 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
                    "/figs8_11_eq1_error/workpiece_x_q7", "/dofs/q9", "/coupling/iterations", "/cutting_force/y"):
         assert rows.get(entity) == 2250, (entity, rows.get(entity))
     assert "/world/workpiece_block" in rows
+    # redrive: the workpiece fresh against the recorded robot, bit for bit; then a changed model
+    for extra, identical in (([], True), (["--set", "cutting.Ktc_MPa=800"], False)):
+        report = tmp_path / "redrive.json"
+        proc = subprocess.run([PY, "-m", "cosim.cli", "replay", str(out / "run.mcap"), "--redrive", "workpiece",
+                               "--json", str(report), *extra], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        result = json.loads(report.read_text())
+        assert result["compared"] == counts["workpiece/result"]
+        assert (result["identical"] == result["compared"]) is identical
+        assert (result["max_abs_diff"] == 0.0) is identical
+    # --bus: the recording republished under a new run id, seen by a plain subscriber
+    from cosim.transport import Bus, config, free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    listener = Bus("again", config("peer", [endpoint], []))
+    seen: Counter[str] = Counter()
+    try:
+        listener.subscribe("cosim/again/**", lambda key, payload: seen.update([key.split("/", 2)[2]]))
+        proc = subprocess.run([PY, "-m", "cosim.cli", "replay", str(out / "run.mcap"), "--bus", "--new-run", "again",
+                               "--connect", endpoint], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        time.sleep(0.5)
+    finally:
+        listener.close()
+    assert seen == counts
 
 
 def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -> None:
