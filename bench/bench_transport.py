@@ -77,17 +77,18 @@ def zenoh_rtt(n: int = 3000) -> dict[str, float]:
     return {"median_us": times[n // 2] * 1e6, "p99_us": times[int(n * 0.99)] * 1e6}
 
 
-def distributed(scheme: str, h: float, duration: float, record: bool = True) -> dict[str, float]:
+def distributed(scheme: str, h: float, duration: float, record: bool = True, view: bool = False) -> dict[str, float]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "cosim.cli", "launch", str(ROOT / "scenarios" / "short.toml"), "--out", str(out),
                "--quiet", "--set", f"cosim.scheme={scheme}", "--set", f"cosim.macro_step_s={h}", "--set",
-               f"scenario.duration_s={duration}"] + ([] if record else ["--no-record"])
+               f"scenario.duration_s={duration}"] + ([] if record else ["--no-record"]) + \
+            (["--rerun", "save", str(Path(tmp) / "view.rrd")] if view else [])
         subprocess.run(cmd, check=True, capture_output=True, timeout=900)
         s = json.loads((out / "summary.json").read_text())
     steps = s["rows"] - 1
     compute = sum(p["compute_s"] for p in s["participants"].values())
-    return {"scheme": scheme, "h": h, "record": record, "macro_steps": steps, "stepping_s": s["wall_time_s"],
+    return {"scheme": scheme, "h": h, "record": record, "view": view, "macro_steps": steps, "stepping_s": s["wall_time_s"],
             "per_step_us": 1e6 * s["wall_time_s"] / steps, "models_us_per_step": 1e6 * compute / steps,
             "mean_iterations": s["mean_iterations"]}
 
@@ -114,6 +115,13 @@ def main() -> None:
                      f"{r['models_us_per_step']:.0f} | {r['mean_iterations']:.2f} |")
     for off, on in zip(rows[::2], rows[1::2], strict=True):
         lines.append(f"\nrecording overhead, {off['scheme']}: {100 * (on['per_step_us'] / off['per_step_us'] - 1):+.0f} %")
+    for scheme in ("jacobi", "iterative"):
+        plain = distributed(scheme, 1e-4, 0.45, False)
+        viewed = distributed(scheme, 1e-4, 0.45, True, True)
+        rows += [plain, viewed]
+        extra = 100 * (viewed["per_step_us"] / plain["per_step_us"] - 1)
+        lines.append(f"\nrecording + Rerun view overhead, {scheme}: {plain['per_step_us']:.0f} -> "
+                     f"{viewed['per_step_us']:.0f} us per step ({extra:+.0f} %)")
     print("\n".join(lines))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -205,7 +205,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     sets = [item for kv in args.set for item in ("--set", kv)]
     master_cmd = [sys.executable, "-m", "master_node", str(args.scenario), "--out", str(out), "--run", run,
                   "--listen", endpoint, *sets] + (["--quiet"] if args.quiet else []) + \
-        ([] if args.no_record else ["--record", str(out / "run.mcap")])
+        ([] if args.no_record else ["--record", str(out / "run.mcap")]) + \
+        (["--rerun", *args.rerun] if args.rerun else []) + (["--reference", args.reference] if args.reference else [])
     procs: dict[str, subprocess.Popen[bytes]] = {}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
@@ -481,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--out", required=True, help="output directory (as cosim run, plus logs/)")
     la.add_argument("--run", help="run id (default: a new one)")
     la.add_argument("--no-record", action="store_true", help="do not record the run to OUT/run.mcap")
+    la.add_argument("--rerun", nargs="+", metavar="SINK", help="live Rerun view: spawn | connect [URL] | save FILE.rrd "
+                                                              "| serve")
+    la.add_argument("--reference", help="with --rerun: a cosim mono run directory for the eq. 1 error plots")
     la.set_defaults(func=cmd_launch)
 
     ro = sub.add_parser("router", help="a Zenoh router, for nodes on several machines")

@@ -191,3 +191,43 @@ class RerunView:
 
 
 __all__ = ["RerunView", "open_stream", "blueprint"]
+
+
+class ViewThread:
+    """A Rerun view fed from a process's bus tap, drained by a thread in batches (the master's
+    ``--rerun``): the stepping loop only appends to a list."""
+
+    def __init__(self, bus: Any, sink: list[str], reference: Path | None = None) -> None:
+        import threading
+
+        self.rec = open_stream(sink, bus.run, reference is not None)
+        self.view = RerunView(self.rec, reference)
+        self._pending: list[tuple[str, bytes]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        bus.taps.append(self._add)
+        self._thread = threading.Thread(target=self._run, name="rerun-view", daemon=True)
+        self._thread.start()
+
+    def _add(self, key: str, payload: bytes, stamp: int | None) -> None:
+        if key.endswith("/result") or key.endswith("/announce") or key.endswith("/init"):
+            with self._lock:
+                self._pending.append((key, payload))
+
+    def _drain(self) -> None:
+        with self._lock:
+            batch, self._pending = self._pending, []
+        for key, payload in batch:
+            self.view.feed(key, payload)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.1):
+            self._drain()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=30)
+        self._drain()
+        self.view.close()
+        self.rec.flush()
+        self.rec.disconnect()

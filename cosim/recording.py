@@ -115,7 +115,7 @@ class RecorderThread:
             self.log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
-        bus.tap = self.log.add
+        bus.taps.append(self.log.add)
         self._thread.start()
 
     def _run(self) -> None:

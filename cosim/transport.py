@@ -96,8 +96,8 @@ class Bus:
         self._entities: list[Any] = []
         self._lock = threading.Lock()
         self.closed = False
-        # an observer of every message this process sends or receives (the master's recorder)
-        self.tap: Callable[[str, bytes, int | None], None] | None = None
+        # observers of every message this process sends or receives (the master's recorder, view)
+        self.taps: list[Callable[[str, bytes, int | None], None]] = []
 
     def key(self, participant: str, message: str) -> str:
         return f"cosim/{self.run}/{participant}/{message}"
@@ -114,15 +114,17 @@ class Bus:
                                                      congestion_control=zenoh.CongestionControl.BLOCK)
                 self._pubs[key] = pub
         pub.put(payload)
-        if self.tap is not None:
-            self.tap(key, payload, None)
+        for tap in self.taps:
+            tap(key, payload, None)
 
     def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
             key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            if self.tap is not None:
+            if self.taps:
                 ts = sample.timestamp
-                self.tap(key, payload, ts.get_time_as_ntp64().as_nanos() if ts is not None else None)
+                stamp = ts.get_time_as_ntp64().as_nanos() if ts is not None else None
+                for tap in self.taps:
+                    tap(key, payload, stamp)
             callback(key, payload)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))

@@ -99,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--step-timeout", type=float, default=1.0, help="seconds a participant has for one step")
     ap.add_argument("--init-timeout", type=float, default=120.0, help="seconds to wait for participants to join")
     ap.add_argument("--record", help="record every message of the run to this MCAP file")
+    ap.add_argument("--rerun", nargs="+", metavar="SINK", help="live Rerun view: spawn | connect [URL] | "
+                                                              "save FILE.rrd | serve")
+    ap.add_argument("--reference", help="with --rerun: a cosim mono run directory for the eq. 1 error plots")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s master: %(message)s", stream=sys.stderr)
@@ -121,6 +124,16 @@ def main(argv: list[str] | None = None) -> int:
         from cosim.recording import RecorderThread
 
         recorder = RecorderThread(bus, Path(args.record), Path(args.scenario), sc.data)
+    viewer = None
+    if args.rerun:
+        from cosim.liveview import ViewThread
+
+        try:
+            viewer = ViewThread(bus, args.rerun, Path(args.reference) if args.reference else None)
+        except (ValueError, RuntimeError) as exc:
+            print(f"error: --rerun {' '.join(args.rerun)}: {exc}", file=sys.stderr)
+            bus.close()
+            return 2
     proxies: dict[str, RemoteParticipant] = {}
     status, reason, code = "error", "", 1
     result = None
@@ -158,6 +171,8 @@ def main(argv: list[str] | None = None) -> int:
             bus.close()
             if recorder is not None:
                 recorder.close()
+            if viewer is not None:
+                viewer.close()
     wall = time.perf_counter() - start
     summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
     summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3),
