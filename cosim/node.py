@@ -52,6 +52,14 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
     log = log or logging.getLogger(f"cosim.{name}")
     run = bus.run
     instance = uuid.uuid4().hex[:12]
+    # the duplicate check below only sees the network once the session has joined it
+    joined_by = time.monotonic() + init_timeout_s
+    while bus.connected_peers() == 0:
+        if time.monotonic() > joined_by:
+            log.error("no Zenoh peer reachable within %.0f s", init_timeout_s)
+            return EXIT_FAILED
+        time.sleep(0.02)
+    time.sleep(0.1)  # and has received the liveliness tokens already declared there
     others = bus.alive(bus.key(name, "alive/*"))
     if others:
         log.error("a participant named %r is already in run %r (%s); not starting a second one", name, run,
