@@ -269,14 +269,20 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recording(path: str) -> tuple[Path, str]:
+    """A cosim MCAP recording and its run id, or the one-line error saying what it is instead."""
+    from cosim import recording
+
+    try:
+        return Path(path), recording.check_recording(path)
+    except recording.RecordingError as exc:
+        raise UserError(str(exc)) from None
+
+
 def cmd_recover(args: argparse.Namespace) -> int:
     from cosim import recording
 
-    src = Path(args.mcap)
-    try:
-        recording.check_recording(src)
-    except recording.RecordingError as exc:
-        raise UserError(str(exc)) from None
+    src, _run = _recording(args.mcap)
     dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
     n = recording.recover(src, dst)
     print(f"recovered {n} messages from {src} -> {dst}")
@@ -286,11 +292,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from cosim import recording
 
-    src = Path(args.mcap)
-    try:
-        recording.check_recording(src)
-    except recording.RecordingError as exc:
-        raise UserError(str(exc)) from None
+    src, _run = _recording(args.mcap)
     if not args.csv and not args.parquet:
         raise UserError("export: say where to: --csv DIR and/or --parquet DIR")
     files = []
@@ -305,11 +307,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from cosim import liveview, recording
 
-    src = Path(args.mcap)
-    try:
-        run = recording.check_recording(src)
-    except recording.RecordingError as exc:
-        raise UserError(str(exc)) from None
+    src, run = _recording(args.mcap)
     if args.redrive:
         return _redrive(src, args)
     if args.bus:
