@@ -269,6 +269,32 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from cosim import sweep
+
+    _scenario(args)  # the one-line error for a bad scenario, before anything runs
+    try:
+        hs = [float(v) for v in args.h.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"--h = {args.h!r}: expected comma-separated macro steps in s, e.g. 1e-5,1e-4") from None
+    schemes = [v.strip() for v in args.scheme.split(",") if v.strip()]
+    for scheme in schemes:  # same validation as the file, for each combination
+        for h in hs:
+            load(args.scenario, args.set + [f"cosim.scheme={scheme}", f"cosim.macro_step_s={h!r}"])
+    try:
+        result = sweep.sweep(args.scenario, hs, schemes, Path(args.out), args.set, args.jobs)
+    except RuntimeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print("| scheme | h [s] | status | mean total error [m] | RMSE q7 [m] |")
+    print("|---|---|---|---|---|")
+    for e in result["runs"]:
+        m = e.get("metrics")
+        cells = (f"{m['mean_total_error_m']:.3e} | {m['rmse_m']['q7_m']:.3e}" if m else f"{e.get('reason', '')} | -")
+        print(f"| {e['scheme']} | {e['h']:g} | {e['status']} | {cells} |")
+    return 0
+
+
 def _recording(path: str) -> tuple[Path, str]:
     """A cosim MCAP recording and its run id, or the one-line error saying what it is instead."""
     from cosim import recording
@@ -506,6 +532,14 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--csv", help="output directory for CSV tables")
     ex.add_argument("--parquet", help="output directory for Parquet tables")
     ex.set_defaults(func=cmd_export)
+    sw = sub.add_parser("sweep", help="one co-simulation per macro step (and scheme), each against one mono run")
+    _add_scenario(sw)
+    sw.add_argument("--h", required=True, help="comma-separated macro steps in s, e.g. 1e-5,2e-5,1e-4")
+    sw.add_argument("--scheme", default="iterative", help="comma-separated schemes (default iterative)")
+    sw.add_argument("--out", required=True, help="output directory (one run directory per case, sweep.json)")
+    sw.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
+    sw.set_defaults(func=cmd_sweep)
+
     rp = sub.add_parser("replay", help="replay an MCAP recording (into Rerun)")
     rp.add_argument("mcap")
     rp.add_argument("--rerun", nargs="+", metavar="SINK", help="spawn | connect [URL] | save FILE.rrd | serve")
