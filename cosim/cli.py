@@ -171,11 +171,11 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from cosim.transport import DEFAULT_ENDPOINT, config, endpoints
+    from cosim.transport import DEFAULT_ENDPOINT, endpoints, process_config
 
     listen = endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
     try:
-        session = zenoh.open(config("router", listen, endpoints(args.connect, "COSIM_CONNECT")))
+        session = zenoh.open(process_config("router", args.listen, args.connect, hub=True))
     except zenoh.ZError as exc:
         raise UserError(f"router: cannot listen on {', '.join(listen)}: {exc}") from None
     done = threading.Event()
@@ -243,14 +243,12 @@ def cmd_record(args: argparse.Namespace) -> int:
     import threading
 
     from cosim import recording
-    from cosim.transport import check_run_id, config, endpoints
+    from cosim.transport import check_run_id, process_config
 
     try:
         run = check_run_id(args.run)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    connect = endpoints(args.connect, "COSIM_CONNECT")
-    listen = endpoints(args.listen, "COSIM_LISTEN")
     stop = threading.Event()
     ready = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -262,9 +260,8 @@ def cmd_record(args: argparse.Namespace) -> int:
             print(f"recording run {run} to {args.out}", flush=True)
 
     threading.Thread(target=announce_ready, daemon=True).start()
-    log = recording.record(run, Path(args.out), config("peer", listen, connect or ([] if listen else
-                                                                                 ["tcp/127.0.0.1:7447"])),
-                           scenario_file, ready=ready, stop=stop)
+    log = recording.record(run, Path(args.out), process_config("peer", args.listen, args.connect), scenario_file,
+                           ready=ready, stop=stop)
     print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}", flush=True)
     return 0
 
@@ -346,15 +343,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UserError(str(exc)) from None
     view = liveview.RerunView(rec, Path(args.reference) if args.reference else None)
-    start_wall = time.monotonic()
-    start_log: int | None = None
     n = 0
-    for _schema, channel, message in recording.read_messages(src):
-        if args.speed > 0:
-            start_log = message.log_time if start_log is None else start_log
-            lag = (message.log_time - start_log) / 1e9 / args.speed - (time.monotonic() - start_wall)
-            if lag > 0:
-                time.sleep(lag)
+    for _schema, channel, message in recording.paced(src, args.speed):
         view.feed(channel.topic, message.data)
         n += 1
     view.close()
@@ -384,27 +374,19 @@ def _republish(src: Path, run: str, args: argparse.Namespace) -> int:
     import uuid
 
     from cosim import codec, recording
-    from cosim.transport import Bus, check_run_id, config, endpoints
+    from cosim.transport import Bus, check_run_id, process_config
 
     new_run = check_run_id(args.new_run) if args.new_run else f"replay-{uuid.uuid4().hex[:8]}"
-    connect = endpoints(args.connect, "COSIM_CONNECT")
-    bus = Bus(new_run, config("peer", endpoints(args.listen, "COSIM_LISTEN"), connect or ["tcp/127.0.0.1:7447"]))
+    bus = Bus(new_run, process_config("peer", args.listen, args.connect))
     n = 0
     try:
         time.sleep(0.5)  # let the session meet its peers before publishing
-        start_wall = time.monotonic()
-        start_log: int | None = None
-        for _schema, channel, message in recording.read_messages(src):
+        for _schema, channel, message in recording.paced(src, args.speed):
             kind = recording.message_kind(channel.topic)
             if kind is None:
                 continue
             msg = codec.decode(kind, message.data)
             msg.run = new_run
-            if args.speed > 0:
-                start_log = message.log_time if start_log is None else start_log
-                lag = (message.log_time - start_log) / 1e9 / args.speed - (time.monotonic() - start_wall)
-                if lag > 0:
-                    time.sleep(lag)
             participant = channel.topic.split("/")[2]
             bus.put(bus.key(participant, kind), codec.encode(msg))
             n += 1
@@ -420,7 +402,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     import threading
 
     from cosim import liveview
-    from cosim.transport import Bus, check_run_id, config, endpoints
+    from cosim.transport import Bus, check_run_id, process_config
 
     run = check_run_id(args.run)
     rec = liveview.open_stream(args.rerun, run, args.reference is not None)
@@ -428,8 +410,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    bus = Bus(run, config("peer", endpoints(args.listen, "COSIM_LISTEN"),
-                          endpoints(args.connect, "COSIM_CONNECT") or ["tcp/127.0.0.1:7447"]))
+    bus = Bus(run, process_config("peer", args.listen, args.connect))
     lock = threading.Lock()
 
     def on_sample(key: str, payload: bytes) -> None:

@@ -259,7 +259,7 @@ def main(argv: list[str] | None, role: str, template: type[Participant],
     import argparse
     import sys
 
-    from cosim.transport import DEFAULT_ENDPOINT, TransportError, config, endpoints
+    from cosim.transport import DEFAULT_ENDPOINT, TransportError, process_config
 
     ap = argparse.ArgumentParser(prog=f"python -m {role}_node", description=f"The {role} participant process.")
     ap.add_argument("--run", default=os.environ.get("COSIM_RUN", "default"), help="run id (env COSIM_RUN)")
@@ -271,10 +271,8 @@ def main(argv: list[str] | None, role: str, template: type[Participant],
     ap.add_argument("--init-timeout", type=float, default=120.0, help="seconds to wait for the master's init")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name}: %(message)s", stream=sys.stderr)
-    listen = endpoints(args.listen, "COSIM_LISTEN")
-    connect = endpoints(args.connect, "COSIM_CONNECT") or ([] if listen else [DEFAULT_ENDPOINT])
     try:
-        bus = Bus(args.run, config(args.mode, listen, connect))
+        bus = Bus(args.run, process_config(args.mode, args.listen, args.connect))
     except (ValueError, TransportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE

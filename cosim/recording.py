@@ -225,6 +225,20 @@ def read_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel, Me
             return  # a truncated tail: everything before it was yielded
 
 
+def paced(path: str | Path, speed: float) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """``read_messages`` at ``speed`` times the recorded pace (0: as fast as possible)."""
+    start_wall = time.monotonic()
+    start_log: int | None = None
+    for item in read_messages(path):
+        if speed > 0:
+            log_time = item[2].log_time
+            start_log = log_time if start_log is None else start_log
+            lag = (log_time - start_log) / 1e9 / speed - (time.monotonic() - start_wall)
+            if lag > 0:
+                time.sleep(lag)
+        yield item
+
+
 def recover(src: str | Path, dst: str | Path) -> int:
     """Rewrite the readable part of ``src`` as a valid, indexed MCAP file; returns the count."""
     count = 0

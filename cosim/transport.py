@@ -63,6 +63,18 @@ def endpoints(cli: list[str] | None, env: str) -> list[str]:
     return split_endpoints(os.environ.get(env))
 
 
+def process_config(mode: str, listen_cli: list[str] | None, connect_cli: list[str] | None,
+                   hub: bool = False) -> zenoh.Config:
+    """The configuration of one of our processes from its --listen/--connect (or the env vars):
+    with neither given, the hub (the master, a router) listens on the default endpoint and
+    everyone else connects to it."""
+    listen = endpoints(listen_cli, "COSIM_LISTEN")
+    connect = endpoints(connect_cli, "COSIM_CONNECT")
+    if not listen and not connect:
+        (listen if hub else connect).append(DEFAULT_ENDPOINT)
+    return config(mode, listen, connect)
+
+
 def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (),
            extra: dict[str, Any] | None = None) -> zenoh.Config:
     """A Zenoh configuration that never scouts by multicast and listens where it is told (by

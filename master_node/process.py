@@ -30,7 +30,7 @@ from cosim import codec
 from cosim.progress import Progress
 from cosim.rundir import write_json, write_run_dir
 from cosim.scenario import ScenarioError, load
-from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, config, endpoints
+from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, process_config
 from master_node import harness
 from master_node.algorithms import CouplingError
 from master_node.remote import ParticipantLostError, RemoteParticipant
@@ -110,10 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    connect = endpoints(args.connect, "COSIM_CONNECT")
-    listen = endpoints(args.listen, "COSIM_LISTEN") or ([] if connect else [DEFAULT_ENDPOINT])
     try:
-        bus = Bus(args.run, config(args.mode, listen, connect))
+        bus = Bus(args.run, process_config(args.mode, args.listen, args.connect, hub=True))
     except (ValueError, TransportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
