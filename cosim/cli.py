@@ -12,7 +12,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -49,7 +49,25 @@ def cmd_mono(args: argparse.Namespace) -> int:
     out = Path(args.out)
     write_run_dir(out, sc)
     progress = Progress("mono", sc.n_steps, enabled=not args.quiet)
-    result = monolithic.run(sc, out, progress=progress)
+    recording = None
+    if not args.no_record:
+        import uuid
+
+        from cosim.runlog import FILENAME, MonoRecording
+        from cosim.transport import check_run_id
+
+        try:
+            run_id = check_run_id(args.run) if args.run else f"mono-{uuid.uuid4().hex[:8]}"
+        except ValueError as exc:
+            raise UserError(f"--run: {exc}") from None
+        recording = MonoRecording(out / FILENAME, run_id, sc.data, Path(sc.source) if sc.source else None,
+                                  sc.micro_step)
+    try:
+        result = monolithic.run(sc, out, progress=progress, sink=recording.add if recording else None)
+    except BaseException:
+        if recording is not None:
+            recording.close(status="error", reason="interrupted")
+        raise
     progress.close()
     summary = {
         "kind": "monolithic",
@@ -61,12 +79,19 @@ def cmd_mono(args: argparse.Namespace) -> int:
         "duration_s": sc.duration,
         "rows": result.rows,
         "wall_time_s": round(result.wall_s, 4),
+        "compute_s": round(result.compute_s, 4),
         "peak_abs": result.peaks,
         "chip_search_misses": result.search_misses,
         "timeseries": "timeseries.npy",
     }
     write_json(out / "summary.json", summary)
-    print(f"mono: {sc.n_steps} steps of {sc.micro_step:g} s in {result.wall_s:.2f} s wall -> {out}/timeseries.npy")
+    print(f"mono: {sc.n_steps} steps of {sc.micro_step:g} s in {result.wall_s:.2f} s wall "
+          f"({result.compute_s:.2f} s stepping) -> {out}/timeseries.npy")
+    if recording is not None:
+        t0 = time.perf_counter()
+        recording.close(summary)
+        print(f"recorded {recording.log.written} messages in {time.perf_counter() - t0 + result.wall_s:.2f} s "
+              f"-> {out}/{FILENAME}")
     return 0
 
 
@@ -327,8 +352,21 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _open_view(args: argparse.Namespace, run: str) -> tuple[Any, Any]:
+    """The Rerun sink and view of replay and view; bad sinks and references exit 2 with one line."""
+    from cosim import liveview
+    from cosim.runlog import load_series
+
+    try:
+        reference = load_series(args.reference) if args.reference else None
+        rec = liveview.open_stream(args.rerun, run, reference is not None)
+    except (ValueError, RuntimeError) as exc:
+        raise UserError(str(exc)) from None
+    return rec, liveview.RerunView(rec, reference)
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
-    from cosim import liveview, recording
+    from cosim import recording
 
     src, run = _recording(args.mcap)
     if args.redrive:
@@ -338,11 +376,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not args.rerun:
         raise UserError("replay: say where to: --rerun spawn | connect [URL] | save FILE.rrd | serve, --bus, "
                         "or --redrive robot|workpiece")
-    try:
-        rec = liveview.open_stream(args.rerun, run, args.reference is not None)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
-    view = liveview.RerunView(rec, Path(args.reference) if args.reference else None)
+    rec, view = _open_view(args, run)
     n = 0
     for _schema, channel, message in recording.paced(src, args.speed):
         view.feed(channel.topic, message.data)
@@ -401,12 +435,10 @@ def cmd_view(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from cosim import liveview
     from cosim.transport import Bus, check_run_id, process_config
 
     run = check_run_id(args.run)
-    rec = liveview.open_stream(args.rerun, run, args.reference is not None)
-    view = liveview.RerunView(rec, Path(args.reference) if args.reference else None)
+    rec, view = _open_view(args, run)
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
@@ -457,6 +489,8 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("mono", help="monolithic reference run")
     _add_scenario(m)
     m.add_argument("--out", required=True, help="output directory (timeseries.npy, summary.json)")
+    m.add_argument("--run", help="run id in the recording (default: mono-<random>)")
+    m.add_argument("--no-record", action="store_true", help="do not record the time series to OUT/run.mcap")
     m.set_defaults(func=cmd_mono)
 
     f = sub.add_parser("forces", help="cutting forces of a rigid tool at the nominal feed")

@@ -51,8 +51,43 @@ def blueprint(with_reference: bool) -> rrb.Blueprint:
     ), column_shares=[2, 1]))
 
 
+def serve_web(grpc_port: int, web_port: int, timeout_s: float = 20.0) -> str:
+    """A web viewer and its gRPC proxy on 127.0.0.1 (the Rerun CLI, left running like a spawned
+    viewer), for SDKs to connect to; the URL to open in a browser."""
+    import shutil
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    beside = Path(sys.executable).with_name("rerun")
+    exe = str(beside) if beside.is_file() else shutil.which("rerun")
+    if exe is None:
+        raise RuntimeError("the rerun CLI (from rerun-sdk) is not on PATH")
+    # The SDK's own serve_grpc listens on every interface; the CLI can bind to loopback only.
+    proc = subprocess.Popen([exe, "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+                             "--web-viewer-port", str(web_port)], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", grpc_port)) == 0:
+                break
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError(f"the Rerun web viewer did not start on 127.0.0.1:{grpc_port}")
+        time.sleep(0.1)
+    return f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy (pid {proc.pid})"
+
+
+def _port(text: str, what: str) -> int:
+    if not text.isdigit() or not 0 < int(text) < 65536:
+        raise ValueError(f"--rerun serve {what} port {text!r}: expected a TCP port 1-65535")
+    return int(text)
+
+
 def open_stream(sink: list[str], run: str, with_reference: bool) -> rr.RecordingStream:
-    """``sink``: ["spawn"], ["connect", URL], ["save", FILE] or ["serve"]."""
+    """``sink``: ["spawn"], ["connect", URL], ["save", FILE] or ["serve", GRPC_PORT, WEB_PORT]."""
     rec = rr.RecordingStream("cosim", recording_id=run)
     kind = sink[0]
     if kind == "save":
@@ -62,7 +97,11 @@ def open_stream(sink: list[str], run: str, with_reference: bool) -> rr.Recording
     elif kind == "spawn":
         rec.spawn()
     elif kind == "serve":
-        rec.serve_grpc()
+        grpc_port = _port(sink[1], "gRPC") if len(sink) > 1 else 9876
+        web_port = _port(sink[2], "web") if len(sink) > 2 else 9090
+        url = serve_web(grpc_port, web_port)
+        rec.connect_grpc(f"rerun+http://127.0.0.1:{grpc_port}/proxy")
+        print(f"rerun: web viewer at {url}", flush=True)
     else:
         raise ValueError(f"--rerun {kind}: expected spawn, connect [URL], save FILE or serve")
     rec.send_blueprint(blueprint(with_reference))
@@ -70,7 +109,7 @@ def open_stream(sink: list[str], run: str, with_reference: bool) -> rr.Recording
 
 
 class RerunView:
-    def __init__(self, rec: rr.RecordingStream, reference: Path | None = None) -> None:
+    def __init__(self, rec: rr.RecordingStream, reference: np.ndarray | None = None) -> None:
         self.rec = rec
         self.columns: dict[str, tuple[str, ...]] = {}  # participant -> its observed columns
         self.last: dict[str, Any] = {}  # participant -> latest result of the current step
@@ -80,7 +119,7 @@ class RerunView:
         self.rows: list[np.ndarray] = []
         self.row = np.full(len(timeseries.NAMES), np.nan)
         self.buffers: dict[str, list[float]] = {"t": [], "iterations": [], "residual": []}
-        self.reference = timeseries.read(reference) if reference is not None else None
+        self.reference = reference  # time series of a reference run (eq. 1 error plots)
         self.block_logged = False
         self.steps = 0
         self.pending: set[str] = set()
@@ -200,8 +239,11 @@ class ViewThread:
     def __init__(self, bus: Any, sink: list[str], reference: Path | None = None) -> None:
         import threading
 
-        self.rec = open_stream(sink, bus.run, reference is not None)
-        self.view = RerunView(self.rec, reference)
+        from cosim.runlog import load_series
+
+        ref = load_series(reference) if reference is not None else None
+        self.rec = open_stream(sink, bus.run, ref is not None)
+        self.view = RerunView(self.rec, ref)
         self._pending: list[tuple[str, bytes]] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()

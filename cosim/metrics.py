@@ -42,9 +42,18 @@ class Run:
     @staticmethod
     def open(path: str | Path) -> Run:
         p = Path(path)
+        if p.is_file():
+            from cosim.recording import RecordingError
+            from cosim.runlog import read_series
+
+            try:
+                series, summary, scenario = read_series(p)
+            except RecordingError as exc:
+                raise CompareError(str(exc)) from None
+            return Run(p, summary, scenario, series)
         if not p.is_dir():
-            raise CompareError(f"{p}: not a run directory (compare reads the directories cosim mono, run and "
-                               "launch write)")
+            raise CompareError(f"{p}: not a run directory or MCAP recording (compare reads the directories "
+                               "cosim mono, run and launch write, and their run.mcap)")
         try:
             summary = json.loads((p / "summary.json").read_text())
             scenario = json.loads((p / "scenario.json").read_text())

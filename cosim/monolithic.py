@@ -61,7 +61,7 @@ def record_row(out, row, t, rs, ws, p, fc, theta, kc, dc):
     out[row, 23] = fc[3]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw, dw, cp, psi, lagcs, lags, tipx,
                        tipy, offs, fc, misses, out):
     """Advance robot state ``rs`` (2x3) and workpiece state ``ws`` (5x3) n micro steps from sample
@@ -122,6 +122,7 @@ def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw
 class MonoResult:
     rows: int
     wall_s: float
+    compute_s: float  # in the kernel: the stepping cost without the output's
     peaks: dict[str, float]
     search_misses: int
 
@@ -156,8 +157,10 @@ class Monolithic:
 
 
 def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
-        progress: Callable[[int, int], None] | None = None) -> MonoResult:
-    """Run the whole scenario, streaming ``timeseries.npy`` into ``out_dir``."""
+        progress: Callable[[int, int], None] | None = None,
+        sink: Callable[[np.ndarray], None] | None = None) -> MonoResult:
+    """Run the whole scenario, streaming ``timeseries.npy`` into ``out_dir`` (and every block of
+    rows, in order, to ``sink``: the MCAP recording)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     mono = Monolithic(sc)
@@ -168,20 +171,27 @@ def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
     with TimeSeriesWriter(out_dir / "timeseries.npy", total + 1) as writer:
         first = mono.initial_row()
         writer.write(first)
+        if sink is not None:
+            sink(first)
         np.maximum(peaks, np.abs(first[0]), out=peaks)
         done = 0
+        compute = 0.0
         while done < total:
             n = min(chunk, total - done)
+            t0 = time.perf_counter()
             mono.advance(n, buf)
+            compute += time.perf_counter() - t0
             block = buf[:n]
             writer.write(block)
+            if sink is not None:
+                sink(block)
             np.maximum(peaks, np.abs(block).max(axis=0), out=peaks)
             done += n
             if progress is not None:
                 progress(done, total)
     wall = time.perf_counter() - start
     peak = {name: float(peaks[i]) for i, name in enumerate(NAMES) if name != "t_s"}
-    return MonoResult(total + 1, wall, peak, int(mono.misses[0]))
+    return MonoResult(total + 1, wall, compute, peak, int(mono.misses[0]))
 
 
 __all__ = ["Monolithic", "run", "MonoResult", "record_row", "DTYPE", "BETA", "GAMMA"]

@@ -73,22 +73,29 @@ class McapLog:
         now = time.time_ns()
         self.writer.add_attachment(now, now, name, media_type, data)
 
+    def write(self, key: str, payload: bytes, log_ns: int, pub_ns: int) -> None:
+        """Write one message now (the writer's thread only)."""
+        kind = message_kind(key)
+        if kind is None:
+            return
+        channel = self._channels.get(key)
+        if channel is None:
+            channel = self.writer.register_channel(key, "json", self._schemas[kind], {"message": kind})
+            self._channels[key] = channel
+            self._seq[key] = 0
+        self._seq[key] += 1
+        self.writer.add_message(channel, log_ns, payload, pub_ns, self._seq[key])
+        self.counts[key] = self.counts.get(key, 0) + 1
+        self.written += 1
+
+    def flush(self) -> None:
+        self._fh.flush()
+
     def drain(self) -> int:
         with self._lock:
             batch, self._pending = self._pending, []
         for key, payload, log_ns, pub_ns in batch:
-            kind = message_kind(key)
-            if kind is None:
-                continue
-            channel = self._channels.get(key)
-            if channel is None:
-                channel = self.writer.register_channel(key, "json", self._schemas[kind], {"message": kind})
-                self._channels[key] = channel
-                self._seq[key] = 0
-            self._seq[key] += 1
-            self.writer.add_message(channel, log_ns, payload, pub_ns, self._seq[key])
-            self.counts[key] = self.counts.get(key, 0) + 1
-        self.written += len(batch)
+            self.write(key, payload, log_ns, pub_ns)
         self._fh.flush()
         return len(batch)
 

@@ -30,7 +30,7 @@ def sweep(scenario: str, hs: list[float], schemes: list[str], out: Path, sets: l
     base = [sys.executable, "-m", "cosim.cli"]
     setargs = [x for kv in sets for x in ("--set", kv)]
     mono = out / "mono"
-    code, msg = _run([*base, "mono", scenario, "--out", str(mono), "--quiet", *setargs], timeout_s)
+    code, msg = _run([*base, "mono", scenario, "--out", str(mono), "--quiet", "--no-record", *setargs], timeout_s)
     if code != 0:
         raise RuntimeError(f"the monolithic reference failed: {msg}")
     cases = [(scheme, h) for scheme in schemes for h in hs]

@@ -13,6 +13,7 @@ from collections import Counter
 from pathlib import Path
 
 import jsonschema
+import numpy as np
 from mcap.reader import make_reader
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,6 +100,20 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
                    "/figs8_11_eq1_error/workpiece_x_q7", "/dofs/q9", "/coupling/iterations", "/cutting_force/y"):
         assert rows.get(entity) == 2250, (entity, rows.get(entity))
     assert "/world/workpiece_block" in rows
+    # and the values in it are the recording's, read back with Rerun's own reader
+    from test_liveview import rrd_scalars
+
+    from cosim.runlog import read_series
+
+    series, _, _ = read_series(out / "run.mcap")
+    plots = rrd_scalars(rrd)
+    for entity, col in (("/dofs/q7", "q7_m"), ("/fig6_robot_deflection/x_q1", "q1_m"), ("/cutting_force/x", "fcut_x_N")):
+        assert np.array_equal(plots[entity][1], series[col][1:]), entity
+    per_step: Counter[int] = Counter()
+    with open(out / "run.mcap", "rb") as fh:
+        for _schema, _channel, message in make_reader(fh).iter_messages(topics=[f"cosim/{run}/robot/result"]):
+            per_step[json.loads(message.data)["step"]] += 1
+    assert np.array_equal(plots["/coupling/iterations"][1], [per_step[n] for n in range(2250)])
     # redrive: the workpiece fresh against the recorded robot, bit for bit; then a changed model
     for extra, identical in (([], True), (["--set", "cutting.Ktc_MPa=800"], False)):
         report = tmp_path / "redrive.json"
