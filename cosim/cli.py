@@ -190,6 +190,20 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from cosim import report
+
+    try:
+        result = report.write_report(args.dir, args.out, args.timing_run, args.timing_mono)
+    except report.ReportError as exc:
+        raise UserError(str(exc)) from None
+    print(f"report: {len(result.figures)} figures -> {result.path}")
+    if result.problems:
+        more = f" ({len(result.problems) - 1} more problems listed in {result.path})" if len(result.problems) > 1 else ""
+        raise UserError(result.problems[0] + more)
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     import signal
     import threading
@@ -554,6 +568,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", required=True, help="output directory (one run directory per case, sweep.json)")
     sw.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
     sw.set_defaults(func=cmd_sweep)
+    rpt = sub.add_parser("report", help="the paper's figures and tables from a sweep directory (report.md, figures/)")
+    rpt.add_argument("dir", help="a cosim sweep --out directory (sweep.json, mono/, one run directory per case)")
+    rpt.add_argument("--out", help="where to write report.md and figures/ (default DIR)")
+    rpt.add_argument("--timing-run", help="co-simulation run directory for the wall-time table, e.g. from cosim launch "
+                                          "at h = 1e-4 s (default: the sweep's run, which ran in parallel)")
+    rpt.add_argument("--timing-mono", help="cosim mono run directory for the wall-time table (default: the sweep's)")
+    rpt.set_defaults(func=cmd_report)
 
     rp = sub.add_parser("replay", help="replay an MCAP recording (into Rerun)")
     rp.add_argument("mcap")
