@@ -163,7 +163,7 @@ def bench_mono(cosim: list[str], env: dict[str, str], tmp: Path, overrides: list
 
     def once(tag: str) -> tuple[float, float]:
         out = tmp / f"mono-{tag}"
-        child = run_child([*cosim, "mono", SCENARIO, "--out", str(out), "--quiet", *overrides], env)
+        child = run_child([*cosim, "mono", SCENARIO, "--out", str(out), "--quiet", "--no-record", *overrides], env)
         summary.update(json.loads((out / "summary.json").read_text(encoding="utf-8")))
         shutil.rmtree(out)
         return child.wall_s, float(summary["wall_time_s"])

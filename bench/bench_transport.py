@@ -77,18 +77,21 @@ def zenoh_rtt(n: int = 3000) -> dict[str, float]:
     return {"median_us": times[n // 2] * 1e6, "p99_us": times[int(n * 0.99)] * 1e6}
 
 
-def distributed(scheme: str, h: float, duration: float, record: bool = True, view: bool = False) -> dict[str, float]:
+def distributed(scheme: str, h: float, duration: float, record: bool = True, view: bool = False,
+                scenario: Path = ROOT / "scenarios" / "short.toml") -> dict[str, float]:
+    """One ``cosim launch`` (three processes on loopback); the master's stepping time per macro step."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
-        cmd = [sys.executable, "-m", "cosim.cli", "launch", str(ROOT / "scenarios" / "short.toml"), "--out", str(out),
+        cmd = [sys.executable, "-m", "cosim.cli", "launch", str(scenario), "--out", str(out),
                "--quiet", "--set", f"cosim.scheme={scheme}", "--set", f"cosim.macro_step_s={h}", "--set",
                f"scenario.duration_s={duration}"] + ([] if record else ["--no-record"]) + \
             (["--rerun", "save", str(Path(tmp) / "view.rrd")] if view else [])
-        subprocess.run(cmd, check=True, capture_output=True, timeout=900)
+        subprocess.run(cmd, check=True, capture_output=True, timeout=3600)
         s = json.loads((out / "summary.json").read_text())
     steps = s["rows"] - 1
     compute = sum(p["compute_s"] for p in s["participants"].values())
-    return {"scheme": scheme, "h": h, "record": record, "view": view, "macro_steps": steps, "stepping_s": s["wall_time_s"],
+    return {"scheme": scheme, "h": h, "duration_s": duration, "scenario": scenario.name, "record": record,
+            "view": view, "macro_steps": steps, "stepping_s": s["wall_time_s"],
             "per_step_us": 1e6 * s["wall_time_s"] / steps, "models_us_per_step": 1e6 * compute / steps,
             "mean_iterations": s["mean_iterations"]}
 

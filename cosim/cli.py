@@ -446,12 +446,16 @@ def _republish(src: Path, run: str, args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    import os
     import signal
     import threading
+    import uuid
 
     from cosim.transport import Bus, check_run_id, process_config
 
     run = check_run_id(args.run)
+    if args.nice:
+        os.nice(args.nice)  # an observer: under load the run's own processes get the cores first
     rec, view = _open_view(args, run)
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -465,9 +469,17 @@ def cmd_view(args: argparse.Namespace) -> int:
         if view.closed:
             done.set()
 
-    bus.subscribe(f"cosim/{run}/**", on_sample)
+    # what the view draws from: not the step commands, half of the traffic
+    for kind in ("announce", "init", "result", "stop", "bye"):
+        bus.subscribe(bus.key("*", kind), on_sample)
+    # the run is over for the view when its master leaves, whether or not a stop came first
+    bus.watch_liveliness(bus.key("master", "alive/*"), lambda key, alive: None if alive else done.set(), history=False)
+    bus.token("viewer", uuid.uuid4().hex[:12])  # tells a master that started this view that it listens
     print(f"viewing run {run}", flush=True)
-    done.wait()
+    while not done.wait(0.25):
+        with lock:
+            if view.stopped_at is not None and time.monotonic() - view.stopped_at > 3.0:
+                break  # a participant that never says bye does not keep the view open
     bus.close()
     with lock:
         view.close()
@@ -599,6 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--reference", help="a cosim mono run directory: adds the eq. 1 error plots")
     vw.add_argument("--connect", action="append", help="endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
     vw.add_argument("--listen", action="append", help="endpoint(s) to listen on (env COSIM_LISTEN)")
+    vw.add_argument("--nice", type=int, default=10, help="niceness added to this process (default 10; 0: none)")
     vw.set_defaults(func=cmd_view)
     for name in PROCESS_COMMANDS:
         sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",

@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import time
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -21,6 +23,20 @@ import rerun.blueprint as rrb
 from cosim import codec, timeseries
 
 BATCH = 4096
+SINKS = ("spawn", "connect", "save", "serve")
+
+
+class _ViewResult(msgspec.Struct):
+    """The fields of a result the view uses (decoding only these is several times cheaper)."""
+
+    name: str
+    step: int
+    t: float
+    outputs: list[float]
+    observe: list[float]
+
+
+_RESULT = msgspec.json.Decoder(_ViewResult)
 
 # entity path -> time-series column, in the paper's numbering and naming
 PLOTS: dict[str, str] = {
@@ -114,16 +130,17 @@ class RerunView:
         self.columns: dict[str, tuple[str, ...]] = {}  # participant -> its observed columns
         self.last: dict[str, Any] = {}  # participant -> latest result of the current step
         self.iterations: dict[str, int] = {}
-        self.prev_outputs: dict[str, np.ndarray] = {}
         self.residual: dict[str, float] = {}
         self.rows: list[np.ndarray] = []
-        self.row = np.full(len(timeseries.NAMES), np.nan)
+        self.partial: dict[int, list[Any]] = {}  # step -> [row, participants in it, iterations, residual]
         self.buffers: dict[str, list[float]] = {"t": [], "iterations": [], "residual": []}
         self.reference = reference  # time series of a reference run (eq. 1 error plots)
         self.block_logged = False
         self.steps = 0
-        self.pending: set[str] = set()
         self.closed = False
+        self.stopped_at: float | None = None  # when the master's stop came
+        self.byes: set[str] = set()
+        self._index: dict[str, np.ndarray] = {}  # participant -> time-series columns of its observe values
 
     def feed(self, key: str, payload: bytes) -> None:
         kind = key.rsplit("/", 1)[-1]
@@ -133,40 +150,71 @@ class RerunView:
             except codec.DecodeError:
                 return
             self.columns[ann.name] = tuple(ann.columns)
+            self._index[ann.name] = np.array([timeseries.INDEX[c] for c in ann.columns if c in timeseries.INDEX])
         elif kind == "init" and not self.block_logged:
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 self._log_block(json.loads(payload)["scenario"])
         elif kind == "result":
             try:
-                res = codec.decode("result", payload)
-            except codec.DecodeError:
+                res = _RESULT.decode(payload)
+            except msgspec.DecodeError:
                 return
             prev = self.last.get(res.name)
             if prev is not None and res.step != prev.step:
                 self._accept(res.name, prev)
             if prev is not None and res.step == prev.step:
                 self.iterations[res.name] = self.iterations.get(res.name, 1) + 1
-                change = np.abs(np.asarray(res.outputs) - np.asarray(prev.outputs))
-                self.residual[res.name] = float(change.max())
+                pairs = zip(res.outputs, prev.outputs, strict=False)
+                self.residual[res.name] = max((abs(a - b) for a, b in pairs), default=0.0)
             else:
                 self.iterations[res.name] = 1
                 self.residual[res.name] = 0.0
             self.last[res.name] = res
         elif kind == "stop":
-            self.close()
+            # a participant's last results may still be on their way by another route: its bye
+            # comes after them on the same one
+            self.stopped_at = time.monotonic()
+            if self.byes >= set(self.columns):
+                self.close()
+        elif kind == "bye":
+            with contextlib.suppress(msgspec.DecodeError):
+                self.byes.add(msgspec.json.decode(payload)["name"])
+            if self.stopped_at is not None and self.byes >= set(self.columns):
+                self.close()
 
     def _accept(self, name: str, res: Any) -> None:
-        cols = self.columns.get(name, ())
-        for col, value in zip(cols, res.observe, strict=False):
-            self.row[timeseries.INDEX[col]] = value
-        self.row[0] = res.t
-        self.pending.add(name)
-        if self.pending >= set(self.columns) and self.columns:
-            self.rows.append(self.row.copy())
-            self.buffers["t"].append(res.t)
-            self.buffers["iterations"].append(float(max(self.iterations.values(), default=1)))
-            self.buffers["residual"].append(float(max(self.residual.values(), default=0.0)))
-            self.pending = set()
+        """The final result of ``name`` for its step. Rows are assembled per step index, not in
+        arrival order: results of different participants reach an observer by different routes."""
+        entry = self.partial.get(res.step)
+        if entry is None:
+            entry = self.partial[res.step] = [np.full(len(timeseries.NAMES), np.nan), set(), 1, 0.0]
+        row, names = entry[0], entry[1]
+        idx = self._index.get(name)
+        if idx is not None and len(idx) == len(res.observe):
+            row[idx] = res.observe
+        row[0] = res.t
+        names.add(name)
+        entry[2] = max(entry[2], self.iterations.get(name, 1))
+        entry[3] = max(entry[3], self.residual.get(name, 0.0))
+        self._emit()
+
+    def _emit(self, final: bool = False) -> None:
+        """Rows of the complete steps, in step order; an incomplete step holds back the later ones
+        (at the end, or when far behind, it is dropped)."""
+        needed = set(self.columns)
+        while self.partial:
+            step = min(self.partial)
+            row, names, iterations, residual = self.partial[step]
+            if not (needed and names >= needed):
+                if not final and len(self.partial) < 256:
+                    return
+                del self.partial[step]
+                continue
+            del self.partial[step]
+            self.rows.append(row)
+            self.buffers["t"].append(row[0])
+            self.buffers["iterations"].append(float(iterations))
+            self.buffers["residual"].append(float(residual))
             if len(self.rows) >= BATCH:
                 self.flush()
 
@@ -226,50 +274,50 @@ class RerunView:
         for name, res in list(self.last.items()):
             self._accept(name, res)
         self.last.clear()
+        self._emit(final=True)
         self.flush()
 
 
-__all__ = ["RerunView", "open_stream", "blueprint"]
+__all__ = ["RerunView", "ViewProcess", "open_stream", "blueprint", "SINKS"]
 
 
-class ViewThread:
-    """A Rerun view fed from a process's bus tap, drained by a thread in batches (the master's
-    ``--rerun``): the stepping loop only appends to a list."""
+class ViewProcess:
+    """The live view of a run as its own, lower-priority process (``cosim view``), started by the
+    master: the view's decoding and the Rerun SDK's threads never hold the master's GIL, and the
+    run's processes get the cores first. Started and subscribed before the run begins."""
 
-    def __init__(self, bus: Any, sink: list[str], reference: Path | None = None) -> None:
-        import threading
+    def __init__(self, bus: Any, sink: list[str], connect: list[str], reference: Path | None = None,
+                 timeout_s: float = 60.0) -> None:
+        import subprocess
+        import sys
+        import time
 
-        from cosim.runlog import load_series
+        cmd = [sys.executable, "-m", "cosim.cli", "view", "--run", bus.run, "--rerun", *sink]
+        for endpoint in connect:
+            cmd += ["--connect", endpoint]
+        if reference is not None:
+            cmd += ["--reference", str(reference)]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        deadline = time.monotonic() + timeout_s
+        while not bus.alive(bus.key("viewer", "alive/*"), timeout_s=0.2):
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the view process exited with code {self.proc.returncode}")
+            if time.monotonic() > deadline:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+                raise RuntimeError(f"the view process did not join run {bus.run!r} within {timeout_s:g} s")
+            time.sleep(0.1)
 
-        ref = load_series(reference) if reference is not None else None
-        self.rec = open_stream(sink, bus.run, ref is not None)
-        self.view = RerunView(self.rec, ref)
-        self._pending: list[tuple[str, bytes]] = []
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        bus.taps.append(self._add)
-        self._thread = threading.Thread(target=self._run, name="rerun-view", daemon=True)
-        self._thread.start()
+    def close(self, timeout_s: float = 120.0) -> None:
+        """Wait for the view to write out what it has (it ends at the run's stop message)."""
+        import subprocess
 
-    def _add(self, key: str, payload: bytes, stamp: int | None) -> None:
-        if key.endswith("/result") or key.endswith("/announce") or key.endswith("/init"):
-            with self._lock:
-                self._pending.append((key, payload))
-
-    def _drain(self) -> None:
-        with self._lock:
-            batch, self._pending = self._pending, []
-        for key, payload in batch:
-            self.view.feed(key, payload)
-
-    def _run(self) -> None:
-        while not self._stop.wait(0.1):
-            self._drain()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=30)
-        self._drain()
-        self.view.close()
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)

@@ -124,14 +124,24 @@ def main(argv: list[str] | None = None) -> int:
         recorder = RecorderThread(bus, Path(args.record), Path(args.scenario), sc.data)
     viewer = None
     if args.rerun:
-        from cosim.liveview import ViewThread
+        from cosim.liveview import SINKS, ViewProcess
+        from cosim.transport import endpoints
 
+        # the view joins through the endpoints the participants use to reach this master
+        via = endpoints(args.connect, "COSIM_CONNECT") or endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
         try:
-            viewer = ViewThread(bus, args.rerun, Path(args.reference) if args.reference else None)
+            if args.rerun[0] not in SINKS:
+                raise ValueError(f"expected one of {', '.join(SINKS)}")
+            viewer = ViewProcess(bus, args.rerun, via, Path(args.reference) if args.reference else None)
         except (ValueError, RuntimeError) as exc:
             print(f"error: --rerun {' '.join(args.rerun)}: {exc}", file=sys.stderr)
             bus.close()
             return 2
+    if recorder:
+        # The writer thread drains thousands of messages per batch; at Python's default 5 ms
+        # switch interval the zenoh callback that wakes the stepping loop can wait that long for
+        # the GIL. A short interval hands it over within 0.2 ms.
+        sys.setswitchinterval(2e-4)
     proxies: dict[str, RemoteParticipant] = {}
     status, reason, code = "error", "", 1
     result = None

@@ -38,7 +38,7 @@ def cosim(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
 @pytest.fixture(scope="module")
 def mono(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("mono") / "mono"
-    cosim("mono", str(SHORT), "--out", str(out), "--quiet", "--run", "ref", "--set", "scenario.duration_s=0.1")
+    cosim("mono", str(SHORT), "--out", str(out), "--quiet", "--run", "ref", "--set", "scenario.duration_s=0.2")
     return out
 
 
@@ -95,16 +95,24 @@ def test_mono_records_the_channels_a_cosimulation_records(mono: Path) -> None:
     # the recording holds the time series, bit for bit
     series, summary, scenario = read_series(mono / "run.mcap")
     assert series.dtype == npy.dtype and all(np.array_equal(series[n], npy[n]) for n in npy.dtype.names)
-    assert summary["energy_residual_J"] == 0.0 and scenario["scenario"]["duration_s"] == 0.1
+    assert summary["energy_residual_J"] == 0.0 and scenario["scenario"]["duration_s"] == 0.2
 
 
 def test_compare_reads_recordings_and_directories_alike(tmp_path: Path, mono: Path) -> None:
     run = tmp_path / "run"
-    cosim("launch", str(SHORT), "--out", str(run), "--quiet", "--set", "scenario.duration_s=0.1",
-          "--set", "cosim.macro_step_s=1e-4", "--set", "cosim.scheme=iterative")
+    rrd = tmp_path / "live.rrd"
+    cosim("launch", str(SHORT), "--out", str(run), "--quiet", "--set", "scenario.duration_s=0.2",
+          "--set", "cosim.macro_step_s=1e-4", "--set", "cosim.scheme=iterative", "--rerun", "save", str(rrd))
     npy = np.load(run / "timeseries.npy")
     series, summary, _ = read_series(run / "run.mcap")
     assert all(np.array_equal(series[n], npy[n]) for n in npy.dtype.names)
+    # the live view (its own process, an observer on the bus) drew exactly what was recorded
+    plots = rrd_scalars(rrd)
+    for entity, col in (("/dofs/q1", "q1_m"), ("/fig4_workpiece_displacement/y_q8", "q8_m"),
+                        ("/cutting_force/x", "fcut_x_N")):
+        assert np.array_equal(plots[entity][1], series[col][1:]), entity
+    iterations = np.load(run / "iterations.npy")["iterations"]
+    assert np.array_equal(plots["/coupling/iterations"][1], iterations) and iterations.max() > 1
     cosim("compare", str(run), str(mono), "--json", str(tmp_path / "dirs.json"))
     cosim("compare", str(run / "run.mcap"), str(mono / "run.mcap"), "--json", str(tmp_path / "files.json"))
     a = json.loads((tmp_path / "dirs.json").read_text())
