@@ -210,11 +210,16 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from cosim.transport import DEFAULT_ENDPOINT, endpoints, process_config
+    from cosim.transport import DEFAULT_ENDPOINT, ConfigError, endpoints, process_config
 
     listen = endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
     try:
-        session = zenoh.open(process_config("router", args.listen, args.connect, hub=True))
+        conf = process_config("router", args.listen, args.connect, hub=True)
+    except ConfigError as exc:
+        raise UserError(f"router: {exc}") from None
+    conf.insert_json5("adminspace/enabled", "true")  # read-only: the master asks it whether it is alive
+    try:
+        session = zenoh.open(conf)
     except zenoh.ZError as exc:
         raise UserError(f"router: cannot listen on {', '.join(listen)}: {exc}") from None
     done = threading.Event()
@@ -627,6 +632,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         return int(args.func(args))
     except (UserError, ScenarioError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except ValueError as exc:  # a bad Zenoh setting in the environment (COSIM_LEASE_S, COSIM_TLS_*, ...)
+        from cosim.transport import ConfigError
+
+        if not isinstance(exc, ConfigError):
+            raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -10,6 +10,10 @@ without seeing each other::
 Defaults keep every process on loopback: peer mode, multicast scouting off, the master listening
 on ``tcp/127.0.0.1:7447`` and the participants connecting to it. ``--listen``/``--connect`` (or
 ``COSIM_LISTEN``/``COSIM_CONNECT``, comma-separated) point them elsewhere, e.g. at a router.
+For real networks (docs/deployment.md) :func:`process_config` also reads ``COSIM_MODE`` (peer or
+client), ``COSIM_LEASE_S`` (how soon a silent link counts as dead; default 3 s) and TLS
+certificates (``COSIM_TLS_CA``, ``COSIM_TLS_CERT``, ``COSIM_TLS_KEY``, ``COSIM_TLS_MTLS``); a bad
+value is a :class:`ConfigError` naming the variable, the value and what was expected.
 """
 
 from __future__ import annotations
@@ -29,11 +33,19 @@ from cosim import codec
 from schemas.messages import Message
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_LEASE_S = 3.0  # zenoh's own default is 10 s; a link silent this long is closed
+MODES = ("peer", "client", "router")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(.+)$")
+_HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):([0-9]{1,5})$")
 
 
 class TransportError(RuntimeError):
     pass
+
+
+class ConfigError(ValueError):
+    """A bad Zenoh setting from a flag or an environment variable: one line, exit code 2."""
 
 
 def check_run_id(run: str) -> str:
@@ -63,16 +75,75 @@ def endpoints(cli: list[str] | None, env: str) -> list[str]:
     return split_endpoints(os.environ.get(env))
 
 
+def check_endpoint(endpoint: str, where: str) -> str:
+    """``proto/host:port`` (zenoh's locator syntax; ``#``/``?`` options allowed after it)."""
+    m = _ENDPOINT.match(endpoint)
+    if m and m.group(1) == "unixsock-stream":
+        return endpoint
+    host_port = _HOST_PORT.match(m.group(2).split("#")[0].split("?")[0]) if m else None
+    if host_port is None or int(host_port.group(2)) > 65535:
+        raise ConfigError(f"{where} = {endpoint!r}: expected a Zenoh endpoint PROTO/HOST:PORT with PROTO one of tcp, "
+                          f"udp, tls, quic, ws, e.g. tcp/192.168.1.10:7447")
+    return endpoint
+
+
+def _env_file(name: str) -> str | None:
+    value = os.environ.get(name, "").strip()
+    if value and not os.path.isfile(value):
+        raise ConfigError(f"{name} = {value!r}: expected a readable PEM file, there is no such file")
+    return value or None
+
+
+def env_settings(listen: list[str], connect: list[str]) -> dict[str, Any]:
+    """Zenoh settings from COSIM_LEASE_S and COSIM_TLS_* (unset or empty: defaults, no TLS)."""
+    extra: dict[str, Any] = {}
+    lease = os.environ.get("COSIM_LEASE_S", "").strip()
+    if lease:
+        try:
+            seconds = float(lease)
+        except ValueError:
+            seconds = -1.0
+        if not 0.1 <= seconds <= 3600:
+            raise ConfigError(f"COSIM_LEASE_S = {lease!r}: expected seconds between 0.1 and 3600, e.g. 3")
+        extra["transport/link/tx/lease"] = int(round(seconds * 1000))
+    ca, cert, key = _env_file("COSIM_TLS_CA"), _env_file("COSIM_TLS_CERT"), _env_file("COSIM_TLS_KEY")
+    mtls = os.environ.get("COSIM_TLS_MTLS", "").strip().lower()
+    if mtls not in ("", "0", "1", "false", "true", "no", "yes"):
+        raise ConfigError(f"COSIM_TLS_MTLS = {mtls!r}: expected 1 or 0 (true/false, yes/no)")
+    if (cert is None) != (key is None):
+        raise ConfigError(f"COSIM_TLS_CERT = {cert or ''!r}, COSIM_TLS_KEY = {key or ''!r}: expected both (this "
+                          f"process's certificate and its private key) or neither")
+    if any(e.startswith("tls/") for e in connect) and ca is None:
+        raise ConfigError(f"COSIM_TLS_CA unset: expected the CA certificate that signed the router's, to connect to "
+                          f"{next(e for e in connect if e.startswith('tls/'))}")
+    if any(e.startswith("tls/") for e in listen) and cert is None:
+        raise ConfigError(f"COSIM_TLS_CERT/COSIM_TLS_KEY unset: expected this process's certificate and key, to listen "
+                          f"on {next(e for e in listen if e.startswith('tls/'))}")
+    tls = "transport/link/tls/"
+    if ca:
+        extra[tls + "root_ca_certificate"] = ca
+    if cert and key:
+        extra.update({tls + "listen_certificate": cert, tls + "listen_private_key": key,
+                      tls + "connect_certificate": cert, tls + "connect_private_key": key})
+    if mtls in ("1", "true", "yes"):
+        if ca is None or cert is None:
+            raise ConfigError("COSIM_TLS_MTLS = 1: expected COSIM_TLS_CA, COSIM_TLS_CERT and COSIM_TLS_KEY as well")
+        extra[tls + "enable_mtls"] = True
+    return extra
+
+
 def process_config(mode: str, listen_cli: list[str] | None, connect_cli: list[str] | None,
                    hub: bool = False) -> zenoh.Config:
     """The configuration of one of our processes from its --listen/--connect (or the env vars):
     with neither given, the hub (the master, a router) listens on the default endpoint and
-    everyone else connects to it."""
-    listen = endpoints(listen_cli, "COSIM_LISTEN")
-    connect = endpoints(connect_cli, "COSIM_CONNECT")
+    everyone else connects to it. Lease and TLS come from the environment (:func:`env_settings`)."""
+    if mode not in MODES:
+        raise ConfigError(f"mode (--mode or COSIM_MODE) = {mode!r}: expected peer or client")
+    listen = [check_endpoint(e, "--listen/COSIM_LISTEN") for e in endpoints(listen_cli, "COSIM_LISTEN")]
+    connect = [check_endpoint(e, "--connect/COSIM_CONNECT") for e in endpoints(connect_cli, "COSIM_CONNECT")]
     if not listen and not connect:
         (listen if hub else connect).append(DEFAULT_ENDPOINT)
-    return config(mode, listen, connect)
+    return config(mode, listen, connect, extra=env_settings(listen, connect))
 
 
 def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (),
@@ -90,6 +161,7 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     conf.insert_json5("connect/timeout_ms", "-1")
     # every put carries its publisher's clock: recorders use it as the publish time
     conf.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
+    conf.insert_json5("transport/link/tx/lease", str(int(DEFAULT_LEASE_S * 1000)))
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf
@@ -173,11 +245,21 @@ class Bus:
                 found.append(str(reply.ok.key_expr))
         return found
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Undeclare everything and close the session, waiting at most ``timeout_s``: with the
+        router frozen or unplugged, zenoh's close waits for its own 10 s timeout, and the
+        process that closes is on its way out."""
         if self.closed:
             return
         self.closed = True
-        for entity in reversed(self._entities):
+
+        def shut() -> None:
+            for entity in reversed(self._entities):
+                with contextlib.suppress(zenoh.ZError):
+                    entity.undeclare()
             with contextlib.suppress(zenoh.ZError):
-                entity.undeclare()
-        self.session.close()
+                self.session.close()
+
+        worker = threading.Thread(target=shut, name="zenoh-close", daemon=True)
+        worker.start()
+        worker.join(timeout_s)

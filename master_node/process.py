@@ -21,7 +21,10 @@ import argparse
 import logging
 import os
 import queue
+import shlex
+import signal
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -85,11 +88,33 @@ def collect(bus: Bus, timeout_s: float) -> dict[str, Announce]:
     return accepted
 
 
+def lost_report(bus: Bus, proxies: dict[str, RemoteParticipant]) -> str:
+    """After one participant was lost: which are unreachable with it, and whether this process
+    still has a Zenoh network at all (a router stopped or unplugged takes every participant with
+    it; the first one the master waited for is only the first to be noticed)."""
+    if bus.connected_peers() == 0:
+        return f"; lost {', '.join(proxies)}: no Zenoh router or peer is connected any more"
+    # a frozen or unplugged router keeps its link until the lease ends, and the session answers
+    # liveliness queries from its own cache: ask the router itself (its admin space, which
+    # `cosim router` opens read-only)
+    routers = [str(z) for z in bus.session.info.routers_zid()]
+    if routers and not any(r.ok is not None for r in bus.session.get(f"@/{routers[0]}/router", timeout=0.3)):
+        return f"; lost {', '.join(proxies)}: the Zenoh router {routers[0]} does not answer (stopped or unreachable)"
+    alive = set(bus.alive(bus.key("*", "alive/*"), timeout_s=0.3))
+    lost = [n for n, p in proxies.items() if p.gone or bus.key(n, f"alive/{p.instance}") not in alive]
+    if len(lost) > 1:
+        return f"; lost {', '.join(lost)}: none answers a liveliness query (router or network down?)"
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m master_node", description=__doc__.splitlines()[0])
-    ap.add_argument("scenario")
-    ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    env = os.environ
+    ap.add_argument("scenario", nargs="?", default=env.get("COSIM_SCENARIO") or None,
+                    help="scenario file (env COSIM_SCENARIO)")
+    ap.add_argument("--out", default=env.get("COSIM_OUT") or None, help="output directory (env COSIM_OUT)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="scenario override, repeatable (env COSIM_SET: space-separated KEY=VALUE, applied first)")
     ap.add_argument("--run", default=os.environ.get("COSIM_RUN", "default"), help="run id (env COSIM_RUN)")
     ap.add_argument("--listen", action="append", help=f"Zenoh endpoint(s) to listen on (env COSIM_LISTEN; default "
                                                       f"{DEFAULT_ENDPOINT} unless --connect is given)")
@@ -98,15 +123,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"))
     ap.add_argument("--step-timeout", type=float, default=1.0, help="seconds a participant has for one step")
     ap.add_argument("--init-timeout", type=float, default=120.0, help="seconds to wait for participants to join")
-    ap.add_argument("--record", help="record every message of the run to this MCAP file")
+    ap.add_argument("--record", default=env.get("COSIM_RECORD") or None,
+                    help="record every message of the run to this MCAP file (env COSIM_RECORD)")
     ap.add_argument("--rerun", nargs="+", metavar="SINK", help="live Rerun view: spawn | connect [URL] | "
                                                               "save FILE.rrd | serve")
     ap.add_argument("--reference", help="with --rerun: a cosim mono run directory for the eq. 1 error plots")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s master: %(message)s", stream=sys.stderr)
+    if args.scenario is None or args.out is None:
+        print(f"error: {'a scenario file (argument or COSIM_SCENARIO)' if args.scenario is None else '--out (or COSIM_OUT)'}"
+              f" is required", file=sys.stderr)
+        return 2
     try:
-        sc = load(args.scenario, args.set)
+        env_sets = shlex.split(env.get("COSIM_SET", ""))
+    except ValueError as exc:
+        print(f"error: COSIM_SET = {env.get('COSIM_SET')!r}: expected space-separated KEY=VALUE ({exc})", file=sys.stderr)
+        return 2
+    try:
+        sc = load(args.scenario, env_sets + args.set)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -146,6 +181,16 @@ def main(argv: list[str] | None = None) -> int:
     status, reason, code = "error", "", 1
     result = None
     start = time.perf_counter()
+    finishing = [False]
+
+    def on_sigterm(signum: int, frame: object) -> None:
+        # docker compose stops every container once one exits (--exit-code-from): during the run
+        # that is an interrupt; after it, the outputs are being written and get finished first
+        if not finishing[0]:
+            raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_sigterm)
     try:
         bus.token("master", uuid.uuid4().hex[:12])
         announced = collect(bus, args.init_timeout)
@@ -161,22 +206,27 @@ def main(argv: list[str] | None = None) -> int:
         bus.watch_liveliness(bus.key("*", "alive/*"), on_liveliness)
         progress = Progress("master", sc.n_macro, enabled=not args.quiet)
         result = harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]))
+        finishing[0] = True
         progress.close()
         status, reason, code = "ok", "run complete", 0
     except HandshakeError as exc:
+        finishing[0] = True
         reason, code = str(exc), 2
     except (ParticipantLostError, CouplingError) as exc:
-        reason, code = str(exc), 1
+        finishing[0] = True
+        reason, code = str(exc) + (lost_report(bus, proxies) if isinstance(exc, ParticipantLostError) else ""), 1
         log.error("aborting run %s: %s", args.run, reason)
     except KeyboardInterrupt:
+        finishing[0] = True
         reason, code = "interrupted", 130
     finally:
+        finishing[0] = True
         try:
             bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
             deadline = time.monotonic() + (2.0 if code == 0 else 0.5)
             stats = {name: p.collect_bye(deadline) for name, p in proxies.items()}
         finally:
-            bus.close()
+            bus.close(timeout_s=2.0 if code == 0 else 0.5)
             if recorder is not None:
                 recorder.close()
             if viewer is not None:

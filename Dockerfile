@@ -1,0 +1,48 @@
+# syntax=docker/dockerfile:1
+# One image for the router, the master, the robot and the workpiece (docker-compose.yml;
+# docs/deployment.md). Build: docker build -t cosim-milling .   Keep the Rerun viewer binary
+# (280 MB, only needed to open a viewer window from inside a container): --build-arg WITH_VIEWER=1
+ARG PYTHON_IMAGE=python:3.11-slim
+
+# --- builder: a virtual environment with the project and its dependencies ----------------------
+# Every dependency ships manylinux wheels for Python 3.11, so no compiler is needed even here; the
+# stage exists so that pip, its cache and the sources stay out of the runtime image.
+FROM ${PYTHON_IMAGE} AS builder
+ARG WITH_VIEWER=0
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY cosim cosim
+COPY robot_node robot_node
+COPY workpiece_node workpiece_node
+COPY master_node master_node
+COPY schemas schemas
+# The Rerun SDK (logging, save to .rrd, serve, connect) lives in rerun_bindings; rerun_cli/rerun
+# is the viewer executable (280 MB), which only `--rerun spawn` starts.
+RUN pip install --only-binary=:all: . \
+ && if [ "$WITH_VIEWER" != "1" ]; then rm -f /opt/venv/lib/python3.11/site-packages/rerun_cli/rerun; fi
+
+# --- runtime --------------------------------------------------------------------------------------
+FROM ${PYTHON_IMAGE} AS runtime
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    XDG_CACHE_HOME=/opt/cosim-cache \
+    MPLCONFIGDIR=/tmp/matplotlib
+RUN useradd --create-home --uid 1000 --shell /usr/sbin/nologin cosim \
+ && mkdir -p /opt/cosim-cache /runs \
+ && chown cosim:cosim /runs
+COPY --from=builder /opt/venv /opt/venv
+WORKDIR /app
+COPY scenarios scenarios
+# compile the numba kernels once, into the image (the cache is keyed on the sources; a different
+# CPU at run time only costs a recompilation); any uid may add to it (compose's COSIM_UID)
+RUN cosim run scenarios/short.toml --out /tmp/warm --quiet --set scenario.duration_s=0.02 \
+ && cosim mono scenarios/short.toml --out /tmp/warm --quiet --set scenario.duration_s=0.02 \
+ && rm -rf /tmp/warm && chmod -R a+rwX /opt/cosim-cache
+USER cosim
+EXPOSE 7447
+# docker-compose.yml gives each service its command; alone, the image is a router
+CMD ["cosim", "router", "--listen", "tcp/0.0.0.0:7447"]
