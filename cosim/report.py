@@ -462,7 +462,7 @@ def fig_iterations_energy(cases: list[Case]) -> Figure:
     axes[0].set_ylabel("mean iterations per macro step [-]")
     axes[0].set_title("Iterations per macro step")
     axes[1].set_ylabel("|interface energy residual| [J]")
-    axes[1].set_title("Interface energy residual over the run (work on the robot minus work seen by the workpiece)")
+    axes[1].set_title("Interface energy residual over the run")
     for ax in axes:
         ax.set_xlabel("macro step h [s]")
         ax.legend(loc="best", fontsize=8)
