@@ -33,6 +33,9 @@ x-node-env: &node-env
   <<: *zenoh-env
   COSIM_MODE: ${COSIM_MODE:-client}
   COSIM_CONNECT: ${COSIM_CONNECT:-tcp/router:7447}
+  # peer mode only: where a node listens for the others (e.g. tcp/0.0.0.0:7448); unset, they meet
+  # through the router alone
+  COSIM_LISTEN: ${COSIM_NODE_LISTEN:-}
 
 x-node: &node
   <<: *image

@@ -307,7 +307,7 @@ def compose_up(hosts: Hosts, services: dict[str, Any]) -> None:
             assert dep in hosts.procs, f"{name} depends on {dep}, which is not started"
         cmd, env = service_process(svc, svc["command"])
         hosts.start(name, cmd, env)
-        wait_healthy(hosts, name, svc, timeout=60)
+        wait_healthy(hosts, name, svc, timeout=30)
 
 
 def abort_on_exit(hosts: Hosts, timeout: float) -> int:
@@ -342,10 +342,15 @@ def assert_bit_identical(a: np.ndarray, b: np.ndarray) -> None:
         assert np.array_equal(a[name], b[name]), name
 
 
-def test_compose_topology_in_namespaces_equals_the_local_run(hosts: Hosts, warm: None, tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", ["client", "peer"])
+def test_compose_topology_in_namespaces_equals_the_local_run(mode: str, hosts: Hosts, warm: None,
+                                                             tmp_path: Path) -> None:
     sets = "cosim.macro_step_s=2e-4"
     run = f"ns{os.getpid()}"
-    services = resolved_services(COSIM_RUN=run, COSIM_OUT_DIR=str(tmp_path / "runs"), COSIM_SET=sets)
+    peer = {"COSIM_NODE_LISTEN": "tcp/0.0.0.0:7448"} if mode == "peer" else {}
+    services = resolved_services(COSIM_RUN=run, COSIM_OUT_DIR=str(tmp_path / "runs"), COSIM_SET=sets, COSIM_MODE=mode,
+                                 **peer)
+    assert services["robot"]["environment"]["COSIM_MODE"] == mode
     # the router listens on 0.0.0.0 inside its namespace: its bridge address and loopback, no more
     assert services["router"]["environment"]["COSIM_LISTEN"] == "tcp/0.0.0.0:7447"
     assert hosts.addresses("router") == {"127.0.0.1", hosts.addr["router"]}
