@@ -88,18 +88,26 @@ def collect(bus: Bus, timeout_s: float) -> dict[str, Announce]:
     return accepted
 
 
-def lost_report(bus: Bus, proxies: dict[str, RemoteParticipant]) -> str:
+def router_answers(bus: Bus, timeout_s: float) -> str | None:
+    """The id of the router this session is connected to if its admin space answers (`cosim
+    router` opens it read-only; deploy/zenohd.json5 does for zenohd), else None."""
+    routers = [str(z) for z in bus.session.info.routers_zid()]
+    if routers and any(r.ok is not None for r in bus.session.get(f"@/{routers[0]}/router", timeout=timeout_s)):
+        return routers[0]
+    return None
+
+
+def lost_report(bus: Bus, proxies: dict[str, RemoteParticipant], router: str | None) -> str:
     """After one participant was lost: which are unreachable with it, and whether this process
     still has a Zenoh network at all (a router stopped or unplugged takes every participant with
-    it; the first one the master waited for is only the first to be noticed)."""
+    it; the first one the master waited for is only the first to be noticed). ``router``: the
+    router that answered at the start of the run, if any."""
     if bus.connected_peers() == 0:
         return f"; lost {', '.join(proxies)}: no Zenoh router or peer is connected any more"
     # a frozen or unplugged router keeps its link until the lease ends, and the session answers
-    # liveliness queries from its own cache: ask the router itself (its admin space, which
-    # `cosim router` opens read-only)
-    routers = [str(z) for z in bus.session.info.routers_zid()]
-    if routers and not any(r.ok is not None for r in bus.session.get(f"@/{routers[0]}/router", timeout=0.3)):
-        return f"; lost {', '.join(proxies)}: the Zenoh router {routers[0]} does not answer (stopped or unreachable)"
+    # liveliness queries from its own cache: ask the router itself
+    if router is not None and router_answers(bus, 0.3) is None:
+        return f"; lost {', '.join(proxies)}: the Zenoh router {router} does not answer (stopped or unreachable)"
     alive = set(bus.alive(bus.key("*", "alive/*"), timeout_s=0.3))
     lost = [n for n, p in proxies.items() if p.gone or bus.key(n, f"alive/{p.instance}") not in alive]
     if len(lost) > 1:
@@ -182,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     result = None
     start = time.perf_counter()
     finishing = [False]
+    router: str | None = None
 
     def on_sigterm(signum: int, frame: object) -> None:
         # docker compose stops every container once one exits (--exit-code-from): during the run
@@ -194,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         bus.token("master", uuid.uuid4().hex[:12])
         announced = collect(bus, args.init_timeout)
+        router = router_answers(bus, 1.0)
         for name in ROLES:
             proxies[name] = RemoteParticipant(bus, announced[name], sc.data, sc.micro_step, args.step_timeout,
                                               args.init_timeout, log)
@@ -214,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         reason, code = str(exc), 2
     except (ParticipantLostError, CouplingError) as exc:
         finishing[0] = True
-        reason, code = str(exc) + (lost_report(bus, proxies) if isinstance(exc, ParticipantLostError) else ""), 1
+        reason, code = str(exc) + (lost_report(bus, proxies, router) if isinstance(exc, ParticipantLostError) else ""), 1
         log.error("aborting run %s: %s", args.run, reason)
     except KeyboardInterrupt:
         finishing[0] = True

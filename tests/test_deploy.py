@@ -373,7 +373,7 @@ LONG_SETS = "cosim.macro_step_s=1e-5 cosim.scheme=iterative"  # a long run: the 
 LEASE_S = 3.0  # docker-compose.yml's COSIM_LEASE_S default
 
 
-@pytest.mark.parametrize("fault", ["router-killed", "router-unplugged"])
+@pytest.mark.parametrize("fault", ["router-killed", "router-unplugged", "workpiece-hung"])
 def test_router_loss_drill(fault: str, hosts: Hosts, warm: None, tmp_path: Path) -> None:
     run = f"drill{os.getpid()}"
     services = resolved_services(COSIM_RUN=run, COSIM_OUT_DIR=str(tmp_path / "runs"), COSIM_SET=LONG_SETS)
@@ -388,8 +388,10 @@ def test_router_loss_drill(fault: str, hosts: Hosts, warm: None, tmp_path: Path)
     t0, t0_wall = time.monotonic(), time.time()
     if fault == "router-killed":
         os.killpg(hosts.procs["router"].pid, signal.SIGKILL)
-    else:  # the router's host gone without a word: no FIN, no RST, only silence
+    elif fault == "router-unplugged":  # the router's host gone without a word: no FIN, no RST, only silence
         sh("ip", "-n", hosts.ns["router"], "link", "set", "cbr", "down")
+    else:  # the control case: the router is fine, one participant hangs
+        os.kill(hosts.procs["workpiece"].pid, signal.SIGSTOP)
     code = hosts.procs["master"].wait(timeout=30)
     elapsed = time.monotonic() - t0
     log = hosts.log("master")
@@ -399,6 +401,9 @@ def test_router_loss_drill(fault: str, hosts: Hosts, warm: None, tmp_path: Path)
     assert reported < LEASE_S, f"the master took {reported:.2f} s to report the loss (lease {LEASE_S:g} s)"
     assert elapsed < LEASE_S, f"the master took {elapsed:.2f} s to exit (lease {LEASE_S:g} s)"
     error = [line for line in log.splitlines() if line.startswith("error: ")][-1]
+    if fault == "workpiece-hung":
+        assert error.startswith("error: workpiece did not answer step") and "lost" not in error, error
+        return
     assert "lost robot, workpiece" in error and "step" in error, error
     # killed: its links close at once (and the master may notice before zenoh has dropped the router)
     assert "no Zenoh router or peer is connected" in error or "does not answer" in error, error
@@ -513,6 +518,41 @@ def test_tls_run_on_loopback(warm: None, tmp_path: Path) -> None:
             proc.wait(timeout=10)
             if proc.stdout:
                 proc.stdout.close()
+
+
+def test_mutual_tls_lets_in_only_a_node_with_a_certificate(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import zenoh
+
+    from cosim.transport import process_config
+
+    certs = make_certificates(tmp_path)
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    own = {"COSIM_TLS_CA": str(certs["ca"]), "COSIM_TLS_CERT": str(certs["cert"]), "COSIM_TLS_KEY": str(certs["key"]),
+           "COSIM_TLS_MTLS": "1"}
+
+    def open_with(env: dict[str, str], mode: str, listen: list[str] | None, connect: list[str] | None) -> Any:
+        for key in own:
+            monkeypatch.delenv(key, raising=False)
+        for key, value in env.items():
+            monkeypatch.setenv(key, value)
+        return zenoh.open(process_config(mode, listen, connect, hub=listen is not None))
+
+    router = open_with(own, "router", [endpoint], None)
+    sessions = [router]
+    try:
+        # the router's certificate doubles as the node's (its key usage allows client auth)
+        with_cert = open_with(own, "peer", None, [endpoint])
+        without = open_with({"COSIM_TLS_CA": str(certs["ca"])}, "peer", None, [endpoint])
+        sessions += [with_cert, without]
+        deadline = time.monotonic() + 5
+        while not list(with_cert.info.routers_zid()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(list(with_cert.info.routers_zid())) == 1
+        time.sleep(1.0)
+        assert list(without.info.routers_zid()) == []
+    finally:
+        for session in reversed(sessions):
+            session.close()
 
 
 # --- settings errors -------------------------------------------------------------------------------------
