@@ -191,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     finishing = [False]
     router: str | None = None
+    network_gone = False
 
     def on_sigterm(signum: int, frame: object) -> None:
         # docker compose stops every container once one exits (--exit-code-from): during the run
@@ -224,7 +225,9 @@ def main(argv: list[str] | None = None) -> int:
         reason, code = str(exc), 2
     except (ParticipantLostError, CouplingError) as exc:
         finishing[0] = True
-        reason, code = str(exc) + (lost_report(bus, proxies, router) if isinstance(exc, ParticipantLostError) else ""), 1
+        report = lost_report(bus, proxies, router) if isinstance(exc, ParticipantLostError) else ""
+        network_gone = "no Zenoh router" in report or "does not answer" in report  # nobody can say bye
+        reason, code = str(exc) + report, 1
         log.error("aborting run %s: %s", args.run, reason)
     except KeyboardInterrupt:
         finishing[0] = True
@@ -233,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
         finishing[0] = True
         try:
             bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
-            deadline = time.monotonic() + (2.0 if code == 0 else 0.5)
+            deadline = time.monotonic() + (2.0 if code == 0 else 0.0 if network_gone else 0.5)
             stats = {name: p.collect_bye(deadline) for name, p in proxies.items()}
         finally:
             bus.close(timeout_s=2.0 if code == 0 else 0.5)

@@ -234,7 +234,7 @@ def _can_make_namespaces() -> str | None:
     probe = f"cosim-probe-{os.getpid()}"
     proc = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True, timeout=20)
     if proc.returncode != 0:
-        return f"cannot create network namespaces here (needs root or CAP_NET_ADMIN): {proc.stderr.strip()}"
+        return f"cannot create network namespaces here (needs root: CAP_NET_ADMIN and CAP_SYS_ADMIN): {proc.stderr.strip()}"
     subprocess.run(["ip", "netns", "del", probe], capture_output=True, timeout=20)
     return None
 
