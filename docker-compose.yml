@@ -2,7 +2,7 @@
 #
 #   docker compose up --build --exit-code-from master
 #
-# runs scenarios/short.toml (0.45 s simulated, a few seconds), writes ./runs/demo/ (timeseries.npy,
+# runs scenarios/short.toml (0.45 s simulated at h = 2e-4 s, ~10 s), writes ./runs/demo/ (timeseries.npy,
 # iterations.npy, summary.json, run.mcap) and exits with the master's status: 0 run complete,
 # 1 aborted (a participant or the router lost), 2 bad input. Every setting is an environment
 # variable with a default (docs/deployment.md lists them), e.g.
@@ -87,7 +87,8 @@ services:
     environment:
       <<: *node-env
       COSIM_SCENARIO: ${COSIM_SCENARIO:-scenarios/short.toml}
-      COSIM_SET: ${COSIM_SET:-}
+      # the demo's macro step (2250 steps); COSIM_SET= (empty) runs the scenario as written
+      COSIM_SET: ${COSIM_SET-cosim.macro_step_s=2e-4}
       COSIM_OUT: /runs/${COSIM_RUN:-demo}
       COSIM_RECORD: /runs/${COSIM_RUN:-demo}/run.mcap
     volumes:

@@ -345,11 +345,11 @@ def assert_bit_identical(a: np.ndarray, b: np.ndarray) -> None:
 @pytest.mark.parametrize("mode", ["client", "peer"])
 def test_compose_topology_in_namespaces_equals_the_local_run(mode: str, hosts: Hosts, warm: None,
                                                              tmp_path: Path) -> None:
-    sets = "cosim.macro_step_s=2e-4"
     run = f"ns{os.getpid()}"
     peer = {"COSIM_NODE_LISTEN": "tcp/0.0.0.0:7448"} if mode == "peer" else {}
-    services = resolved_services(COSIM_RUN=run, COSIM_OUT_DIR=str(tmp_path / "runs"), COSIM_SET=sets, COSIM_MODE=mode,
-                                 **peer)
+    services = resolved_services(COSIM_RUN=run, COSIM_OUT_DIR=str(tmp_path / "runs"), COSIM_MODE=mode, **peer)
+    sets = services["master"]["environment"]["COSIM_SET"]  # the compose file's demo default
+    assert sets == "cosim.macro_step_s=2e-4"
     assert services["robot"]["environment"]["COSIM_MODE"] == mode
     # the router listens on 0.0.0.0 inside its namespace: its bridge address and loopback, no more
     assert services["router"]["environment"]["COSIM_LISTEN"] == "tcp/0.0.0.0:7447"
