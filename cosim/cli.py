@@ -293,11 +293,23 @@ def cmd_record(args: argparse.Namespace) -> int:
         run = check_run_id(args.run)
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    scenario_file = Path(args.scenario) if args.scenario else None
+    if args.stdin:  # fed by the master that started this process (cosim.observer)
+        import json
+        import os
+        import sys
+
+        if args.nice:
+            os.nice(args.nice)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: finish on EOF
+        data = json.loads(Path(args.scenario_json).read_text()) if args.scenario_json else None
+        log = recording.record_stream(sys.stdin.buffer, recording.open_log(Path(args.out), run, scenario_file, data))
+        print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}", flush=True)
+        return 0
     stop = threading.Event()
     ready = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    scenario_file = Path(args.scenario) if args.scenario else None
 
     def announce_ready() -> None:
         if ready.wait(30):
@@ -454,7 +466,6 @@ def cmd_view(args: argparse.Namespace) -> int:
     import os
     import signal
     import threading
-    import uuid
 
     from cosim.transport import Bus, check_run_id, process_config
 
@@ -462,6 +473,16 @@ def cmd_view(args: argparse.Namespace) -> int:
     if args.nice:
         os.nice(args.nice)  # an observer: under load the run's own processes get the cores first
     rec, view = _open_view(args, run)
+    if args.stdin:  # fed by the master that started this process (cosim.observer)
+        from cosim.observer import read_frames
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: finish on EOF
+        for key, payload, _log_ns, _pub_ns in read_frames(sys.stdin.buffer):
+            view.feed(key, payload)
+        view.close()
+        rec.flush()
+        rec.disconnect()
+        return 0
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
@@ -479,7 +500,6 @@ def cmd_view(args: argparse.Namespace) -> int:
         bus.subscribe(bus.key("*", kind), on_sample)
     # the run is over for the view when its master leaves, whether or not a stop came first
     bus.watch_liveliness(bus.key("master", "alive/*"), lambda key, alive: None if alive else done.set(), history=False)
-    bus.token("viewer", uuid.uuid4().hex[:12])  # tells a master that started this view that it listens
     print(f"viewing run {run}", flush=True)
     while not done.wait(0.25):
         with lock:
@@ -567,6 +587,10 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--scenario", help="scenario file to attach")
     rec.add_argument("--connect", action="append", help="endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
     rec.add_argument("--listen", action="append", help="endpoint(s) to listen on (env COSIM_LISTEN)")
+    rec.add_argument("--stdin", action="store_true", help="read the messages from a master's tap on stdin "
+                                                          "(how cosim master --record runs it)")
+    rec.add_argument("--scenario-json", help="with --stdin: the validated scenario, for the metadata")
+    rec.add_argument("--nice", type=int, default=0, help="niceness added to this process")
     rec.set_defaults(func=cmd_record)
 
     rv = sub.add_parser("recover", help="rewrite a truncated MCAP file (a killed run) as a valid, indexed one")
@@ -617,6 +641,8 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--connect", action="append", help="endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
     vw.add_argument("--listen", action="append", help="endpoint(s) to listen on (env COSIM_LISTEN)")
     vw.add_argument("--nice", type=int, default=10, help="niceness added to this process (default 10; 0: none)")
+    vw.add_argument("--stdin", action="store_true", help="read the messages from a master's tap on stdin "
+                                                         "(how cosim master --rerun runs it)")
     vw.set_defaults(func=cmd_view)
     for name in PROCESS_COMMANDS:
         sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",

@@ -278,7 +278,10 @@ class RerunView:
         self.flush()
 
 
-__all__ = ["RerunView", "ViewProcess", "open_stream", "blueprint", "SINKS"]
+__all__ = ["RerunView", "open_stream", "blueprint", "SINKS"]
+
+
+__all__ = ["RerunView", "open_stream", "blueprint", "SINKS"]
 
 
 class ViewProcess:

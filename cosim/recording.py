@@ -21,7 +21,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
@@ -108,31 +108,33 @@ class McapLog:
         self._fh.close()
 
 
-class RecorderThread:
-    """Records what one process's bus sends and receives, drained to MCAP by a thread in batches
-    (the master sees every message of the protocol: it is the hub)."""
+def open_log(path: Path, run: str, scenario_file: Path | None, scenario: dict[str, Any] | None) -> McapLog:
+    """An MCAP log of run ``run`` with the version and scenario as metadata and the file attached."""
+    log = McapLog(path, run)
+    log.metadata("cosim", {"version": __version__, "run": run, "schema_version": str(schemas.SCHEMA_VERSION)})
+    if scenario is not None:
+        log.metadata("scenario", {"name": str(scenario["scenario"]["name"]), "scenario": json.dumps(scenario)})
+    if scenario_file is not None:
+        log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())
+    return log
 
-    def __init__(self, bus: Any, path: Path, scenario_file: Path | None, scenario: dict[str, Any] | None) -> None:
-        self.log = McapLog(path, bus.run)
-        self.log.metadata("cosim", {"version": __version__, "run": bus.run,
-                                    "schema_version": str(schemas.SCHEMA_VERSION)})
-        if scenario is not None:
-            self.log.metadata("scenario", {"name": str(scenario["scenario"]["name"]), "scenario": json.dumps(scenario)})
-        if scenario_file is not None:
-            self.log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="mcap-writer", daemon=True)
-        bus.taps.append(self.log.add)
-        self._thread.start()
 
-    def _run(self) -> None:
-        while not self._stop.wait(0.05):
-            self.log.drain()
+def record_stream(stream: BinaryIO, log: McapLog, flush_s: float = 0.05) -> McapLog:
+    """Write the frames of a master's tap (``cosim.observer``) until the pipe closes, flushing
+    every ``flush_s`` so that a kill leaves every complete chunk on disk."""
+    from cosim.observer import read_frames
 
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=10)
-        self.log.close()
+    last = time.monotonic()
+    try:
+        for key, payload, log_ns, pub_ns in read_frames(stream):
+            log.write(key, payload, log_ns, pub_ns or log_ns)
+            now = time.monotonic()
+            if now - last > flush_s:
+                log.flush()
+                last = now
+    finally:
+        log.close()
+    return log
 
 
 def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, ready: threading.Event | None = None,

@@ -160,31 +160,30 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     write_run_dir(out, sc)
-    recorder = None
+    # Observers run in their own niced processes, fed from this bus's tap (cosim.observer): the
+    # master sees every message of the protocol in the order it acted on them.
+    from cosim.observer import Feed
+
+    observers: list[Feed] = []
     if args.record:
-        from cosim.recording import RecorderThread
-
-        recorder = RecorderThread(bus, Path(args.record), Path(args.scenario), sc.data)
-    viewer = None
+        observers.append(Feed("recorder", ["record", "--stdin", "--run", bus.run, "--out", args.record, "--scenario",
+                                           args.scenario, "--scenario-json", str(out / "scenario.json"), "--nice", "10"]))
     if args.rerun:
-        from cosim.liveview import SINKS, ViewProcess
-        from cosim.transport import endpoints
+        from cosim.liveview import SINKS
 
-        # the view joins through the endpoints the participants use to reach this master
-        via = endpoints(args.connect, "COSIM_CONNECT") or endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
-        try:
-            if args.rerun[0] not in SINKS:
-                raise ValueError(f"expected one of {', '.join(SINKS)}")
-            viewer = ViewProcess(bus, args.rerun, via, Path(args.reference) if args.reference else None)
-        except (ValueError, RuntimeError) as exc:
-            print(f"error: --rerun {' '.join(args.rerun)}: {exc}", file=sys.stderr)
+        problem = None if args.rerun[0] in SINKS else f"expected one of {', '.join(SINKS)}"
+        if args.reference and not Path(args.reference).exists():
+            problem = f"--reference {args.reference}: no such run directory or recording"
+        if problem:
+            print(f"error: --rerun {' '.join(args.rerun)}: {problem}", file=sys.stderr)
+            for feed in observers:
+                feed.close()
             bus.close()
             return 2
-    if recorder:
-        # The writer thread drains thousands of messages per batch; at Python's default 5 ms
-        # switch interval the zenoh callback that wakes the stepping loop can wait that long for
-        # the GIL. A short interval hands it over within 0.2 ms.
-        sys.setswitchinterval(2e-4)
+        observers.append(Feed("view", ["view", "--stdin", "--run", bus.run, "--rerun", *args.rerun]
+                              + (["--reference", args.reference] if args.reference else [])))
+    for feed in observers:
+        bus.taps.append(feed.tap)
     proxies: dict[str, RemoteParticipant] = {}
     status, reason, code = "error", "", 1
     result = None
@@ -240,10 +239,8 @@ def main(argv: list[str] | None = None) -> int:
             stats = {name: p.collect_bye(deadline) for name, p in proxies.items()}
         finally:
             bus.close(timeout_s=2.0 if code == 0 else 0.5)
-            if recorder is not None:
-                recorder.close()
-            if viewer is not None:
-                viewer.close()
+            for feed in observers:
+                feed.close()
     wall = time.perf_counter() - start
     summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
     summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3),

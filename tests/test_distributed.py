@@ -252,7 +252,8 @@ def test_ctrl_c_on_launch_stops_all_three_processes(tmp_path: Path) -> None:
     try:
         wait_for(lambda: _stepping(out), 120, "the run to step")
         children = psutil.Process(launch.pid).children(recursive=True)
-        assert len(children) == 3
+        # master, robot, workpiece, and the master's recorder (an observer process it feeds)
+        assert len(children) == 4 and sum("record" in p.cmdline() for p in children) == 1
         os.kill(launch.pid, signal.SIGINT)
         assert launch.wait(timeout=20) != 0
         gone, alive = psutil.wait_procs(children, timeout=15)
