@@ -64,9 +64,12 @@ def overheads(repeats: int, duration: float) -> list[dict[str, float]]:
             times["recorded"].append(distributed(scheme, 1e-4, duration, record=True)["per_step_us"])
             times["viewed"].append(distributed(scheme, 1e-4, duration, record=True, view=True)["per_step_us"])
         med = {k: statistics.median(v) for k, v in times.items()}
-        rows.append({"scheme": scheme, "runs": times, "median_us": med,
+        low = {k: min(v) for k, v in times.items()}  # the least disturbed run of each kind
+        rows.append({"scheme": scheme, "runs": times, "median_us": med, "min_us": low,
                      "recording_pct": 100 * (med["recorded"] / med["plain"] - 1),
-                     "view_pct": 100 * (med["viewed"] / med["recorded"] - 1)})
+                     "view_pct": 100 * (med["viewed"] / med["recorded"] - 1),
+                     "recording_min_pct": 100 * (low["recorded"] / low["plain"] - 1),
+                     "view_min_pct": 100 * (low["viewed"] / low["recorded"] - 1)})
         print(f"overheads {scheme}: {med}", file=sys.stderr, flush=True)
     return rows
 
@@ -74,7 +77,7 @@ def overheads(repeats: int, duration: float) -> list[dict[str, float]]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a tenth of the simulated time everywhere (smoke run)")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the overhead runs")
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats of the overhead runs")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "bench.json")
     args = ap.parse_args()
     scale = 0.1 if args.quick else 1.0
@@ -86,22 +89,24 @@ def main() -> int:
     print(f"zenoh: {res['zenoh_rtt']}", file=sys.stderr, flush=True)
     res["mono"] = mono(args.quick)
     print(f"mono: {res['mono']}", file=sys.stderr, flush=True)
-    # in-process, the paper scenario; at 1e-5 s a tenth of it (per macro step is what is compared)
+    # in-process: the paper scenario at 1e-4 s; at 1e-5 s the short one (same physics, a 10 mm block,
+    # cutting from 0.13 s), so that the iterative scheme iterates as it does in the cut
+    cases = ((PAPER, 1e-4, 5.0 * scale), (SHORT, 1e-5, 0.45 * scale))
     res["in_process"] = []
     with tempfile.TemporaryDirectory() as tmp:
         in_process(PAPER, ["scenario.duration_s=0.01"], Path(tmp) / "warm")
-        for h, duration in ((1e-4, 5.0 * scale), (1e-5, 0.5 * scale)):
+        for path, h, duration in cases:
             for scheme in SCHEMES:
-                m = in_process(PAPER, [f"scenario.duration_s={duration}", f"cosim.macro_step_s={h}",
-                                       f"cosim.scheme={scheme}"], Path(tmp) / "run")
-                m.update(h=h, scheme=scheme, duration_s=duration)
+                m = in_process(path, [f"scenario.duration_s={duration}", f"cosim.macro_step_s={h}",
+                                      f"cosim.scheme={scheme}"], Path(tmp) / "run")
+                m.update(h=h, scheme=scheme, duration_s=duration, scenario=path.name)
                 res["in_process"].append(m)
                 print(f"in-process {scheme} h={h:g}: {m['per_step_us']:.1f} us/step", file=sys.stderr, flush=True)
     # distributed: three processes on loopback, recording on (the default), the paper scenario
     res["distributed"] = []
-    for h, duration in ((1e-4, 5.0 * scale), (1e-5, 0.5 * scale)):
+    for path, h, duration in cases:
         for scheme in SCHEMES:
-            d = distributed(scheme, h, duration, record=True, scenario=PAPER)
+            d = distributed(scheme, h, duration, record=True, scenario=path)
             res["distributed"].append(d)
             print(f"distributed {scheme} h={h:g}: {d['per_step_us']:.0f} us/step", file=sys.stderr, flush=True)
     res["overheads"] = overheads(args.repeats, 0.45 * (0.5 if args.quick else 1.0))
@@ -116,26 +121,31 @@ def main() -> int:
 
 def table(res: dict) -> str:
     m, rtt = res["mono"], res["zenoh_rtt"]
+    repeats = len(res["overheads"][0]["runs"]["plain"])
     lines = [f"Benchmark of {res['date'][:10]} on {res['cpu']} (2 cores), `{res['command']}`", "",
              f"- Zenoh round trip, two Python processes on loopback: median {rtt['median_us']:.0f} us, "
              f"p99 {rtt['p99_us']:.0f} us; codec encode + decode of a step message {res['codec_us']:.1f} us",
              f"- `cosim mono` paper scenario, {m['duration_s']:g} s at 1e-5 s: {m['plain_stepping_s']:.2f} s stepping, "
              f"{m['plain_process_s']:.2f} s process (paper: {PAPER_MONO_S} s at 1e-4 s on an i9-9900); with its "
              f"MCAP ({m['mcap_mb']:.0f} MB) {m['recorded_process_s']:.2f} s process", "",
-             "| scheme | h [s] | simulated [s] | in-process [us/step] | in-process, whole run [s] | "
+             "| scheme | h [s] | scenario, simulated [s] | in-process [us/step] | in-process, whole run [s] | "
              "distributed [us/step] | distributed, whole run [s] | iterations/step |",
              "|---|---|---|---|---|---|---|---|"]
     for ip, d in zip(res["in_process"], res["distributed"], strict=True):
-        lines.append(f"| {ip['scheme']} | {ip['h']:g} | {ip['duration_s']:g} | {ip['per_step_us']:.0f} | "
+        lines.append(f"| {ip['scheme']} | {ip['h']:g} | {ip['scenario']}, {ip['duration_s']:g} | {ip['per_step_us']:.0f} | "
                      f"{ip['wall_s']:.2f} | {d['per_step_us']:.0f} | {d['stepping_s']:.1f} | "
                      f"{d['mean_iterations']:.2f} |")
     lines += ["", f"Paper, 5 s at h = 1e-4 s on an i9-9900: co-simulation {PAPER_COSIM_S} s, monolithic {PAPER_MONO_S} s.",
-              "", "| overhead (short scenario, h = 1e-4 s, 3 processes) | plain [us/step] | recorded [us/step] | "
-              "recorded + Rerun view [us/step] | recording | view on top |", "|---|---|---|---|---|---|"]
+              "", f"Observer overheads: short scenario, h = 1e-4 s, three processes, {repeats} "
+              "interleaved runs of each kind, median (min) per macro step:", "",
+              "| scheme | plain [us/step] | MCAP recorded [us/step] | recorded + Rerun view (save) [us/step] | "
+              "recording | view on top of it |", "|---|---|---|---|---|---|"]
     for o in res["overheads"]:
-        med = o["median_us"]
-        lines.append(f"| {o['scheme']} | {med['plain']:.0f} | {med['recorded']:.0f} | {med['viewed']:.0f} | "
-                     f"{o['recording_pct']:+.0f} % | {o['view_pct']:+.0f} % |")
+        med, low = o["median_us"], o["min_us"]
+        lines.append(f"| {o['scheme']} | {med['plain']:.0f} ({low['plain']:.0f}) | {med['recorded']:.0f} "
+                     f"({low['recorded']:.0f}) | {med['viewed']:.0f} ({low['viewed']:.0f}) | "
+                     f"{o['recording_pct']:+.0f} % ({o['recording_min_pct']:+.0f} %) | "
+                     f"{o['view_pct']:+.0f} % ({o['view_min_pct']:+.0f} %) |")
     return "\n".join(lines)
 
 
