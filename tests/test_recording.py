@@ -14,6 +14,8 @@ from pathlib import Path
 
 import jsonschema
 import numpy as np
+import psutil
+import pytest
 from mcap.reader import make_reader
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -192,7 +194,8 @@ def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -
         assert sum(1 for _ in reader.iter_messages()) == saved
 
 
-def test_kill_9_of_the_master_then_recover_keeps_every_complete_chunk(tmp_path: Path) -> None:
+@pytest.mark.parametrize("victims", ["master and recorder", "master"])
+def test_kill_9_of_the_master_then_recover_keeps_every_complete_chunk(victims: str, tmp_path: Path) -> None:
     from cosim.transport import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -213,8 +216,13 @@ def test_kill_9_of_the_master_then_recover_keeps_every_complete_chunk(tmp_path: 
         while not mcap.exists() or mcap.stat().st_size < 1_500_000:
             assert time.monotonic() < deadline, "recording did not grow"
             time.sleep(0.1)
-        os.kill(master.pid, signal.SIGKILL)
+        recorder = next(p for p in psutil.Process(master.pid).children() if "record" in p.cmdline())
+        if victims == "master":
+            os.kill(master.pid, signal.SIGKILL)
+        else:  # the master and the recorder it feeds (same process group): nobody is left to finish the file
+            os.killpg(master.pid, signal.SIGKILL)
         master.wait(timeout=10)
+        recorder.wait(timeout=30)
         for p in procs[1:]:
             assert p.wait(timeout=20) == 1  # the participants see the master leave
     finally:
@@ -222,6 +230,8 @@ def test_kill_9_of_the_master_then_recover_keeps_every_complete_chunk(tmp_path: 
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGKILL)
             p.wait(timeout=10)
+    # killed alone, the master leaves its recorder to read end-of-file and finish the file
+    assert (mcap.read_bytes()[-8:] == b"\x89MCAP0\r\n") is (victims == "master")
     proc = subprocess.run([PY, "-m", "cosim.cli", "recover", str(mcap)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     saved = int(proc.stdout.split()[1])
