@@ -79,7 +79,19 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="a tenth of the simulated time everywhere (smoke run)")
     ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats of the overhead runs")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "bench.json")
+    ap.add_argument("--only-overheads", action="store_true",
+                    help="re-measure the observer overheads only, into the existing --out file")
     args = ap.parse_args()
+    if args.only_overheads:
+        res = json.loads(args.out.read_text(encoding="utf-8"))
+        res["overheads"] = overheads(args.repeats, 0.45)
+        res["overheads_date"] = datetime.now(UTC).isoformat()
+        res["command"] = "python bench/bench.py, overheads re-measured with --only-overheads --repeats " \
+                         f"{args.repeats} on {res['overheads_date'][:10]}"
+        res["markdown"] = table(res)
+        print(res["markdown"])
+        args.out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+        return 0
     scale = 0.1 if args.quick else 1.0
     started = time.perf_counter()
     res: dict = {"date": datetime.now(UTC).isoformat(), "cpu": cpu_model(), "quick": args.quick,

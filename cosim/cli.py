@@ -296,11 +296,11 @@ def cmd_record(args: argparse.Namespace) -> int:
     scenario_file = Path(args.scenario) if args.scenario else None
     if args.stdin:  # fed by the master that started this process (cosim.observer)
         import json
-        import os
         import sys
 
-        if args.nice:
-            os.nice(args.nice)
+        from cosim.observer import lower_priority
+
+        lower_priority(args.nice)
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: finish on EOF
         data = json.loads(Path(args.scenario_json).read_text()) if args.scenario_json else None
         log = recording.record_stream(sys.stdin.buffer, recording.open_log(Path(args.out), run, scenario_file, data))
@@ -463,15 +463,15 @@ def _republish(src: Path, run: str, args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    import os
     import signal
     import threading
 
     from cosim.transport import Bus, check_run_id, process_config
 
     run = check_run_id(args.run)
-    if args.nice:
-        os.nice(args.nice)  # an observer: under load the run's own processes get the cores first
+    from cosim.observer import lower_priority
+
+    lower_priority(args.nice)  # an observer: under load the run's own processes get the cores first
     rec, view = _open_view(args, run)
     if args.stdin:  # fed by the master that started this process (cosim.observer)
         from cosim.observer import read_frames

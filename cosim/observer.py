@@ -3,7 +3,7 @@
 The master is the hub: it sees every message of the protocol in the order it acted on them. Its
 tap only appends to a list; a feeder thread packs the list into one buffer every 20 ms and writes
 it to the observer's stdin (the write releases the GIL). The observer (``cosim record --stdin``,
-``cosim view --stdin``) runs niced and does the expensive part (MCAP writing, Rerun logging) on
+``cosim view --stdin``) runs niced, in the idle scheduling class, and does the expensive part (MCAP writing, Rerun logging) on
 whatever core is free, without the GIL the stepping loop needs and without a second subscriber on
 the wire (which would make every participant send every message twice).
 
@@ -82,6 +82,19 @@ class Feed:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             return self.proc.wait(timeout=10)
+
+
+def lower_priority(nice: int) -> None:
+    """An observer's process: ``nice`` added, and on Linux the idle scheduling class, in which it
+    runs only on a core that no process of the run wants (and yields it the moment one does)."""
+    import os
+
+    if nice:
+        os.nice(nice)
+        sched_idle = getattr(os, "SCHED_IDLE", None)
+        if sched_idle is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, sched_idle, os.sched_param(0))
 
 
 def read_frames(stream: BinaryIO) -> Iterator[tuple[str, bytes, int, int | None]]:
