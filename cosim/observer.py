@@ -3,9 +3,10 @@
 The master is the hub: it sees every message of the protocol in the order it acted on them. Its
 tap only appends to a list; a feeder thread packs the list into one buffer every 20 ms and writes
 it to the observer's stdin (the write releases the GIL). The observer (``cosim record --stdin``,
-``cosim view --stdin``) runs niced, in the idle scheduling class, and does the expensive part (MCAP writing, Rerun logging) on
-whatever core is free, without the GIL the stepping loop needs and without a second subscriber on
-the wire (which would make every participant send every message twice).
+``cosim view --stdin``) runs niced, in the idle scheduling class, and does the expensive part
+(MCAP writing, Rerun logging) on whatever core is free, without the GIL the stepping loop needs
+and without a second subscriber on the wire (which would make every participant send every
+message twice).
 
 Frame: ``<HIqq`` (key length, payload length, log time ns, publish time ns or -1), key, payload.
 """
