@@ -185,8 +185,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     except metrics.CompareError as exc:
         raise UserError(str(exc)) from None
     print(metrics.markdown(result))
-    path = Path(args.json) if args.json else Path(args.run) / "compare.json"
-    write_json(path, result)
+    run = Path(args.run)
+    # beside a recording (RUN.compare.json), inside a run directory (RUN/compare.json)
+    default = run.with_name(f"{run.stem}.compare.json") if run.is_file() else run / "compare.json"
+    path = Path(args.json) if args.json else default
+    try:
+        write_json(path, result)
+    except OSError as exc:
+        raise UserError(f"--json {path}: cannot write ({exc.strerror})") from None
+    print(f"-> {path}", file=sys.stderr)
     return 0
 
 

@@ -115,6 +115,8 @@ def test_compare_reads_recordings_and_directories_alike(tmp_path: Path, mono: Pa
     assert np.array_equal(plots["/coupling/iterations"][1], iterations) and iterations.max() > 1
     cosim("compare", str(run), str(mono), "--json", str(tmp_path / "dirs.json"))
     cosim("compare", str(run / "run.mcap"), str(mono / "run.mcap"), "--json", str(tmp_path / "files.json"))
+    cosim("compare", str(run / "run.mcap"), str(mono))  # the default JSON goes beside the recording
+    assert json.loads((run / "run.compare.json").read_text())["n_inc"] == 2000
     a = json.loads((tmp_path / "dirs.json").read_text())
     b = json.loads((tmp_path / "files.json").read_text())
     for key in ("rmse_m", "max_abs_error_m", "mean_total_error_m", "mean_total_abs_error_m", "n_inc", "scheme"):
