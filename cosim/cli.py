@@ -42,6 +42,13 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+def _add_endpoints(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """--connect/--listen of an observer process (the bus it joins)."""
+    p.add_argument("--connect", action="append",
+                   help=f"{prefix}endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
+    p.add_argument("--listen", action="append", help=f"{prefix}endpoint(s) to listen on (env COSIM_LISTEN)")
+
+
 def cmd_mono(args: argparse.Namespace) -> int:
     sc = _scenario(args)
     from cosim import monolithic
@@ -60,8 +67,10 @@ def cmd_mono(args: argparse.Namespace) -> int:
             run_id = check_run_id(args.run) if args.run else f"mono-{uuid.uuid4().hex[:8]}"
         except ValueError as exc:
             raise UserError(f"--run: {exc}") from None
+        from master_node.harness import participant_class
+
         recording = MonoRecording(out / FILENAME, run_id, sc.data, Path(sc.source) if sc.source else None,
-                                  sc.micro_step)
+                                  sc.micro_step, {r: participant_class(r) for r in ("robot", "workpiece")})
     try:
         result = monolithic.run(sc, out, progress=progress, sink=recording.add if recording else None)
     except BaseException:
@@ -390,8 +399,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_view(args: argparse.Namespace, run: str) -> tuple[Any, Any]:
-    """The Rerun sink and view of replay and view; bad sinks and references exit 2 with one line."""
+def _open_view(args: argparse.Namespace, run: str) -> Any:
+    """The Rerun view (and its sink) of replay and view; bad sinks and references exit 2 with one line."""
     from cosim import liveview
     from cosim.runlog import load_series
 
@@ -400,7 +409,7 @@ def _open_view(args: argparse.Namespace, run: str) -> tuple[Any, Any]:
         rec = liveview.open_stream(args.rerun, run, reference is not None)
     except (ValueError, RuntimeError) as exc:
         raise UserError(str(exc)) from None
-    return rec, liveview.RerunView(rec, reference)
+    return liveview.RerunView(rec, reference)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -414,14 +423,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not args.rerun:
         raise UserError("replay: say where to: --rerun spawn | connect [URL] | save FILE.rrd | serve, --bus, "
                         "or --redrive robot|workpiece")
-    rec, view = _open_view(args, run)
+    view = _open_view(args, run)
     n = 0
     for _schema, channel, message in recording.paced(src, args.speed):
         view.feed(channel.topic, message.data)
         n += 1
-    view.close()
-    rec.flush()
-    rec.disconnect()
+    view.finish()
     print(f"replay: {n} messages, {view.steps} macro steps -> rerun {' '.join(args.rerun)}")
     return 0
 
@@ -471,25 +478,30 @@ def _republish(src: Path, run: str, args: argparse.Namespace) -> int:
 
 def cmd_view(args: argparse.Namespace) -> int:
     import signal
-    import threading
 
-    from cosim.transport import Bus, check_run_id, process_config
+    from cosim.observer import lower_priority, read_frames
+    from cosim.transport import check_run_id
 
     run = check_run_id(args.run)
-    from cosim.observer import lower_priority
-
     lower_priority(args.nice)  # an observer: under load the run's own processes get the cores first
-    rec, view = _open_view(args, run)
+    view = _open_view(args, run)
     if args.stdin:  # fed by the master that started this process (cosim.observer)
-        from cosim.observer import read_frames
-
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: finish on EOF
         for key, payload, _log_ns, _pub_ns in read_frames(sys.stdin.buffer):
             view.feed(key, payload)
-        view.close()
-        rec.flush()
-        rec.disconnect()
-        return 0
+    else:
+        _view_from_bus(args, run, view)
+    view.finish()
+    return 0
+
+
+def _view_from_bus(args: argparse.Namespace, run: str, view: Any) -> None:
+    """Feed ``view`` as a subscriber on the bus until the run is over for it."""
+    import signal
+    import threading
+
+    from cosim.transport import Bus, process_config
+
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
@@ -515,9 +527,6 @@ def cmd_view(args: argparse.Namespace) -> int:
     bus.close()
     with lock:
         view.close()
-    rec.flush()
-    rec.disconnect()
-    return 0
 
 
 PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "workpiece": "workpiece_node"}
@@ -592,8 +601,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--run", required=True)
     rec.add_argument("--out", required=True, help="MCAP file")
     rec.add_argument("--scenario", help="scenario file to attach")
-    rec.add_argument("--connect", action="append", help="endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
-    rec.add_argument("--listen", action="append", help="endpoint(s) to listen on (env COSIM_LISTEN)")
+    _add_endpoints(rec)
     rec.add_argument("--stdin", action="store_true", help="read the messages from a master's tap on stdin "
                                                           "(how cosim master --record runs it)")
     rec.add_argument("--scenario-json", help="with --stdin: the validated scenario, for the metadata")
@@ -631,8 +639,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--reference", help="a cosim mono run directory: adds the eq. 1 error plots")
     rp.add_argument("--bus", action="store_true", help="republish the recorded messages on Zenoh under a new run id")
     rp.add_argument("--new-run", help="run id for --bus (default: a new one)")
-    rp.add_argument("--connect", action="append", help="with --bus: endpoint(s) (default tcp/127.0.0.1:7447)")
-    rp.add_argument("--listen", action="append", help="with --bus: endpoint(s) to listen on")
+    _add_endpoints(rp, "with --bus: ")
     rp.add_argument("--redrive", choices=("robot", "workpiece"),
                     help="run this subsystem fresh against the other's recorded outputs and compare")
     rp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -645,8 +652,7 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--rerun", nargs="+", required=True, metavar="SINK",
                     help="spawn | connect [URL] | save FILE.rrd | serve")
     vw.add_argument("--reference", help="a cosim mono run directory: adds the eq. 1 error plots")
-    vw.add_argument("--connect", action="append", help="endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
-    vw.add_argument("--listen", action="append", help="endpoint(s) to listen on (env COSIM_LISTEN)")
+    _add_endpoints(vw)
     vw.add_argument("--nice", type=int, default=10, help="niceness added to this process (default 10; 0: none)")
     vw.add_argument("--stdin", action="store_true", help="read the messages from a master's tap on stdin "
                                                          "(how cosim master --rerun runs it)")

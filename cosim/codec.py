@@ -10,7 +10,7 @@ from typing import Any, TypeVar
 
 import msgspec
 
-from schemas.messages import SCHEMA_VERSION, TYPES, Message
+from schemas.messages import SCHEMA_VERSION, TYPES, Message, Port
 
 M = TypeVar("M", bound=Message)
 
@@ -21,6 +21,11 @@ class DecodeError(ValueError):
 
 _ENCODER = msgspec.json.Encoder()
 _DECODERS = {name: msgspec.json.Decoder(cls) for name, cls in TYPES.items()}
+
+
+def ports(ports: Any) -> list[Port]:
+    """A participant's ports (``cosim.participant.Port``) as the wire announces them."""
+    return [Port(p.name, p.unit, p.size) for p in ports]
 
 
 def encode(message: Message) -> bytes:

@@ -119,7 +119,7 @@ def open_stream(sink: list[str], run: str, with_reference: bool) -> rr.Recording
         rec.connect_grpc(f"rerun+http://127.0.0.1:{grpc_port}/proxy")
         print(f"rerun: web viewer at {url}", flush=True)
     else:
-        raise ValueError(f"--rerun {kind}: expected spawn, connect [URL], save FILE or serve")
+        raise ValueError(f"--rerun {kind}: expected one of {', '.join(SINKS)}")
     rec.send_blueprint(blueprint(with_reference))
     return rec
 
@@ -276,6 +276,12 @@ class RerunView:
         self.last.clear()
         self._emit(final=True)
         self.flush()
+
+    def finish(self) -> None:
+        """Close the view and hand everything to the sink (the end of a replay or an observer)."""
+        self.close()
+        self.rec.flush()
+        self.rec.disconnect()
 
 
 __all__ = ["RerunView", "open_stream", "blueprint", "SINKS"]

@@ -34,13 +34,9 @@ from cosim import codec
 from cosim.participant import Participant
 from cosim.scenario import Scenario, ScenarioError, validate
 from cosim.transport import Bus
-from schemas.messages import Announce, Bye, Error, Port, Ready, Result, Stats
+from schemas.messages import Announce, Bye, Error, Ready, Result, Stats
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED = 0, 1, 2, 3
-
-
-def _ports(ports: tuple[Any, ...]) -> list[Port]:
-    return [Port(p.name, p.unit, p.size) for p in ports]
 
 
 def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus: Bus,
@@ -83,7 +79,7 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
                          lambda key, alive: inbox.put(("master-alive" if alive else "master-lost", b"")))
     bus.token(name, instance)
     announce = Announce(run=run, name=name, role=role, instance=instance, pid=os.getpid(), host=socket.gethostname(),
-                        inputs=_ports(template.inputs), outputs=_ports(template.outputs),
+                        inputs=codec.ports(template.inputs), outputs=codec.ports(template.outputs),
                         columns=list(template.columns), capabilities=["save-restore", "polynomial-inputs"])
     stats = {"steps": 0, "commands": 0, "restores": 0, "rejected": 0, "compute_s": 0.0}
 

@@ -29,23 +29,18 @@ from mcap.stream_reader import StreamReader
 
 import schemas
 from cosim import __version__, codec
+from cosim.participant import Participant
 from cosim.recording import McapLog, RecordingError, check_recording, read_messages
-from cosim.timeseries import DTYPE, NAMES
-from schemas.messages import Announce, Message, Port, Ready, Result, Stop
+from cosim.timeseries import DTYPE, INDEX, NAMES
+from schemas.messages import Announce, Message, Ready, Result, Stop
 
 FILENAME = "run.mcap"
-ROBOT_COLUMNS = ("q1_m", "q2_m", "q3_m", "q4_m", "q5_m", "q6_m", "vr_x_m_s", "vr_y_m_s", "vr_z_m_s")
-WORKPIECE_COLUMNS = ("q7_m", "q8_m", "q9_m", "tip_x_m", "tip_y_m", "tip_z_m", "fcut_x_N", "fcut_y_N", "fcut_z_N",
-                     "f_x_N", "f_y_N", "f_z_N", "spindle_angle_rad", "torque_N_m")
-_INDEX = {name: i for i, name in enumerate(NAMES)}
 
 
 def _idx(names: tuple[str, ...]) -> np.ndarray:
-    return np.array([_INDEX[n] for n in names])
+    return np.array([INDEX[n] for n in names])
 
 
-_ROBOT = _idx(ROBOT_COLUMNS)
-_WORKPIECE = _idx(WORKPIECE_COLUMNS)
 _X_R = _idx(("q1_m", "q2_m", "q3_m"))
 _BASE = _idx(("q4_m", "q5_m", "q6_m"))
 _V_R = _idx(("vr_x_m_s", "vr_y_m_s", "vr_z_m_s"))
@@ -57,8 +52,13 @@ class MonoRecording:
     kernel (which releases the GIL) computes the next block meanwhile."""
 
     def __init__(self, path: Path, run: str, scenario: dict[str, Any], scenario_file: Path | None,
-                 micro_step: float) -> None:
+                 micro_step: float, templates: dict[str, type[Participant]]) -> None:
+        """``templates``: the robot and workpiece participant classes, whose ports and observed
+        columns the recording announces, as a co-simulation's participants do."""
         self.log = McapLog(path, run)
+        self.templates = templates
+        self._robot = _idx(templates["robot"].columns)
+        self._workpiece = _idx(templates["workpiece"].columns)
         self.run = run
         self.dt = micro_step
         self.log.metadata("cosim", {"version": __version__, "run": run, "kind": "monolithic",
@@ -82,19 +82,15 @@ class MonoRecording:
 
     def _begin(self, row: np.ndarray) -> None:
         host, pid = socket.gethostname(), os.getpid()
-        for name, inputs, outputs, columns in (
-                ("robot", [Port("force", "N", 3)], [Port("position", "m", 3), Port("velocity", "m/s", 3)],
-                 ROBOT_COLUMNS),
-                ("workpiece", [Port("position", "m", 3), Port("velocity", "m/s", 3)], [Port("force", "N", 3)],
-                 WORKPIECE_COLUMNS)):
+        for name, cls in self.templates.items():
             self._put(name, Announce(run=self.run, name=name, role=name, instance="mono", pid=pid, host=host,
-                                     inputs=inputs, outputs=outputs, columns=list(columns),
-                                     capabilities=["monolithic"]), 0.0)
+                                     inputs=codec.ports(cls.inputs), outputs=codec.ports(cls.outputs),
+                                     columns=list(cls.columns), capabilities=["monolithic"]), 0.0)
         robot_out, wp_out = self._outputs(row[None, :])
         self._put("robot", Ready(run=self.run, name="robot", instance="mono", outputs=robot_out[0].tolist(),
-                                 observe=row[_ROBOT].tolist()), 0.0)
+                                 observe=row[self._robot].tolist()), 0.0)
         self._put("workpiece", Ready(run=self.run, name="workpiece", instance="mono", outputs=wp_out[0].tolist(),
-                                     observe=row[_WORKPIECE].tolist()), 0.0)
+                                     observe=row[self._workpiece].tolist()), 0.0)
 
     @staticmethod
     def _outputs(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -107,7 +103,7 @@ class MonoRecording:
         power = (both[:, _F] * both[:, _V_R]).sum(axis=1)
         work = 0.5 * (power[:-1] + power[1:]) * self.dt  # the robot participant's trapezoid, per micro step
         robot_out, wp_out = self._outputs(rows)
-        robot_obs, wp_obs = rows[:, _ROBOT].tolist(), rows[:, _WORKPIECE].tolist()
+        robot_obs, wp_obs = rows[:, self._robot].tolist(), rows[:, self._workpiece].tolist()
         robot_out_l, wp_out_l, ts, works = robot_out.tolist(), wp_out.tolist(), rows[:, 0].tolist(), work.tolist()
         for i, t in enumerate(ts):
             self.step += 1

@@ -32,9 +32,13 @@ PARTICIPANTS = {
 }
 
 
-def load_participant(role: str, sc: Scenario) -> Participant:
+def participant_class(role: str) -> type[Participant]:
     module, _, cls = PARTICIPANTS[role].partition(":")
-    return getattr(importlib.import_module(module), cls).from_scenario(sc)  # type: ignore[no-any-return]
+    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
+
+
+def load_participant(role: str, sc: Scenario) -> Participant:
+    return participant_class(role).from_scenario(sc)  # type: ignore[attr-defined,no-any-return]
 
 
 @dataclass
