@@ -137,7 +137,7 @@ def read_series(run_dir: Path) -> np.ndarray:
     if not run_dir.is_dir():
         raise ReportError(f"{run_dir}: missing run directory (expected the output of cosim run/mono/launch)")
     try:
-        data = np.load(path, mmap_mode="r")
+        data = timeseries.read(run_dir)
     except FileNotFoundError:
         raise ReportError(f"{path}: missing (expected the run's time series)") from None
     except (ValueError, EOFError, OSError) as exc:
