@@ -22,7 +22,8 @@ import numpy as np
 
 from cosim import scenario
 from cosim.participant import Participant
-from master_node import algorithms, harness
+from cosim import algorithms
+from master_node import harness
 
 ROOT = Path(__file__).resolve().parents[1]
 

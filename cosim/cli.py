@@ -167,7 +167,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     write_run_dir(out, sc)
     progress = Progress("run", sc.n_macro, enabled=not args.quiet)
-    from master_node.algorithms import CouplingError
+    from cosim.algorithms import CouplingError
 
     try:
         result = harness.run(sc, out, progress=progress)
@@ -390,12 +390,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     src, _run = _recording(args.mcap)
     if not args.csv and not args.parquet:
         raise UserError("export: say where to: --csv DIR and/or --parquet DIR")
-    files = []
-    if args.csv:
-        files += recording.export_csv(src, args.csv)
-    if args.parquet:
-        files += recording.export_csv(src, args.parquet, parquet=True)
-    print(f"exported {len(files)} tables from {src} -> {', '.join(d for d in (args.csv, args.parquet) if d)}")
+    progress = Progress("export", 1, enabled=not args.quiet)
+    try:
+        files = recording.export(src, args.csv, args.parquet, progress=progress)
+    except recording.RecordingError as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        raise UserError(f"export: cannot write {exc.filename or ''} ({exc.strerror})") from None
+    finally:
+        progress.close()
+    print(f"exported {len(files)} files from {src} -> {', '.join(d for d in (args.csv, args.parquet) if d)}")
     return 0
 
 
@@ -444,7 +448,7 @@ def _redrive(src: Path, args: argparse.Namespace) -> int:
     write_json(out, result)
     verdict = "bit for bit" if result["identical"] == result["compared"] else \
         f"{result['compared'] - result['identical']} differ, max |difference| {result['max_abs_diff']:.3e}"
-    print(f"redrive {args.redrive}: {result['compared']} recorded results compared, {result['identical']} identical "
+    print(f"redrive {args.redrive}: {result['compared']} recorded step records compared, {result['identical']} identical "
           f"({verdict}) -> {out}")
     return 0
 
@@ -514,8 +518,8 @@ def _view_from_bus(args: argparse.Namespace, run: str, view: Any) -> None:
         if view.closed:
             done.set()
 
-    # what the view draws from: not the step commands, half of the traffic
-    for kind in ("announce", "init", "result", "stop", "bye"):
+    # what the view draws from: not the participants' outputs to each other, most of the traffic
+    for kind in ("announce", "init", "results", "stop", "bye"):
         bus.subscribe(bus.key("*", kind), on_sample)
     # the run is over for the view when its master leaves, whether or not a stop came first
     bus.watch_liveliness(bus.key("master", "alive/*"), lambda key, alive: None if alive else done.set(), history=False)
@@ -612,10 +616,11 @@ def build_parser() -> argparse.ArgumentParser:
     rv.add_argument("mcap")
     rv.add_argument("--out", help="output file (default NAME.recovered.mcap)")
     rv.set_defaults(func=cmd_recover)
-    ex = sub.add_parser("export", help="one CSV table per channel of an MCAP recording")
+    ex = sub.add_parser("export", help="one CSV/Parquet table per channel of an MCAP recording")
     ex.add_argument("mcap")
     ex.add_argument("--csv", help="output directory for CSV tables")
     ex.add_argument("--parquet", help="output directory for Parquet tables")
+    ex.add_argument("--quiet", action="store_true", help="no progress bar")
     ex.set_defaults(func=cmd_export)
     sw = sub.add_parser("sweep", help="one co-simulation per macro step (and scheme), each against one mono run")
     _add_scenario(sw)

@@ -7,13 +7,16 @@ Protocol, participant side:
 3. ``init`` for another instance of the same name: leave (exit 3);
    for this one: build the model from the scenario in it, compile the kernels (one step
    saved and restored), answer ``ready`` with the outputs at t = 0;
-4. answer each ``step`` with a ``result``; restore/save as the command says;
+4. ``start`` (every participant's instance, ports and outputs at t = 0, the first grant): step
+   through the run with this process's own copy of the master algorithm (cosim.dataplane),
+   outputs published straight to the peers, peers' outputs awaited within the step deadline,
+   records sent to the master in blocks; wait for a ``grant`` before stepping past the window;
 5. ``stop``: say ``bye`` with statistics; exit 0 if the run ended well, 1 otherwise;
-   the master's token leaving: exit 1.
+   the master's token leaving: exit 1. A peer silent past the deadline or gone: an ``error``
+   naming it (``blame``), exit 1.
 
-Anything that does not decode, belongs to another run or another instance, repeats a sequence
-number, or asks for a step out of order is rejected with a logged reason and counted; it never
-changes the model's state.
+Anything that does not decode, belongs to another run or another instance, or repeats an attempt
+already taken is rejected, counted, and logged once per kind; it never changes the model's state.
 """
 
 from __future__ import annotations
@@ -22,19 +25,19 @@ import logging
 import os
 import queue
 import socket
-import threading
 import time
 import uuid
 from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
 from cosim import codec
+from cosim.algorithms import CouplingError
+from cosim.dataplane import Control, Ended, PeerLostError, Stepper
 from cosim.participant import Participant
 from cosim.scenario import Scenario, ScenarioError, validate
 from cosim.transport import Bus
-from schemas.messages import Announce, Bye, Error, Ready, Result, Stats
+from schemas.messages import Announce, Bye, Error, Ready, Start, Stats
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED = 0, 1, 2, 3
 
@@ -62,60 +65,95 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
                   others[0].rsplit("/", 1)[-1])
         return EXIT_REFUSED
     inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
-    pending_steps: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-    handler: list[Callable[[bytes], None] | None] = [None]
+    control = Control()
 
-    def on_step(key: str, payload: bytes) -> None:
-        fn = handler[0]
-        if fn is None:
-            pending_steps.put(payload)
-        else:
-            fn(payload)
+    def on_stop(key: str, payload: bytes) -> None:
+        control.ended = True
+        inbox.put(("stop", payload))
 
+    def on_master(key: str, alive: bool) -> None:
+        if not alive:
+            control.ended = True
+        inbox.put(("master-alive" if alive else "master-lost", b""))
+
+    outputs = bus.receiver(bus.key("*", "output"))
+    grants = bus.receiver(bus.key("master", "grant"), capacity=64)
     bus.subscribe(bus.key(name, "init"), lambda key, payload: inbox.put(("init", payload)))
-    bus.subscribe(bus.key(name, "step"), on_step)
-    bus.subscribe(bus.key("master", "stop"), lambda key, payload: inbox.put(("stop", payload)))
-    bus.watch_liveliness(bus.key("master", "alive/*"),
-                         lambda key, alive: inbox.put(("master-alive" if alive else "master-lost", b"")))
+    bus.subscribe(bus.key(name, "start"), lambda key, payload: inbox.put(("start", payload)))
+    bus.subscribe(bus.key("master", "stop"), on_stop)
+    bus.watch_liveliness(bus.key("master", "alive/*"), on_master)
     bus.token(name, instance)
     announce = Announce(run=run, name=name, role=role, instance=instance, pid=os.getpid(), host=socket.gethostname(),
                         inputs=codec.ports(template.inputs), outputs=codec.ports(template.outputs),
-                        columns=list(template.columns), capabilities=["save-restore", "polynomial-inputs"])
+                        columns=list(template.columns), capabilities=["save-restore", "polynomial-inputs",
+                                                                      "direct-data-plane"])
     stats = {"steps": 0, "commands": 0, "restores": 0, "rejected": 0, "compute_s": 0.0}
+    rejected_kinds: set[str] = set()
 
     def reject(reason: str) -> None:
         stats["rejected"] += 1
-        log.warning("rejected: %s", reason)
+        kind = reason.split(":", 1)[0]
+        if kind not in rejected_kinds:  # once per kind: a flood must not flood the log too
+            rejected_kinds.add(kind)
+            log.warning("rejected: %s (further rejections of this kind are only counted)", reason)
+
+    def error(message: str, blame: str | None = None) -> None:
+        bus.publish(name, Error(run=run, name=name, instance=instance, step=None, message=message, blame=blame))
 
     # --- handshake ---------------------------------------------------------------------------
     model: Participant | None = None
+    sc: Scenario | None = None
+    start: Start | None = None
     deadline = time.monotonic() + init_timeout_s
     next_announce = 0.0
-    while model is None:
+    while start is None:
         now = time.monotonic()
         if now > deadline:
-            log.error("no init from the master of run %r within %.0f s", run, init_timeout_s)
+            log.error("no %s from the master of run %r within %.0f s", "init" if model is None else "start", run,
+                      init_timeout_s)
             return EXIT_FAILED
-        if now >= next_announce:
+        if model is None and now >= next_announce:
             bus.publish(name, announce)
             next_announce = now + 0.25
         try:
             kind, payload = inbox.get(timeout=max(0.01, min(0.25, next_announce - now)))
         except queue.Empty:
             continue
-        if kind in ("master-alive", "master-lost"):
+        if kind == "master-alive":
             continue
-        if kind == "stop":
-            log.error("the run ended before this participant joined")
+        if kind == "master-lost" and model is not None:
+            log.error("the master of run %r is gone", run)
             return EXIT_FAILED
+        if kind == "stop":
+            log.error("the run ended before this participant %s", "joined" if model is None else "started stepping")
+            return EXIT_FAILED
+        if kind == "start":
+            try:
+                msg = codec.decode("start", payload, run)
+            except codec.DecodeError as exc:
+                reject(str(exc))
+                continue
+            if model is None or msg.instance != instance or msg.name != name:
+                reject(f"start: for {msg.name}/{msg.instance} before or outside this participant's handshake")
+                continue
+            start = msg
+            continue
+        if kind != "init":
+            continue
         try:
             init = codec.decode("init", payload, run)
         except codec.DecodeError as exc:
             reject(str(exc))
             continue
         if init.instance != instance:
-            log.error("another %r (instance %s) joined run %r first; leaving", name, init.instance, run)
-            return EXIT_REFUSED
+            if model is None:
+                log.error("another %r (instance %s) joined run %r first; leaving", name, init.instance, run)
+                return EXIT_REFUSED
+            reject("init: for another instance")
+            continue
+        if model is not None:
+            reject("init: repeated")
+            continue
         try:
             sc = Scenario(validate(init.scenario, "init"), source="init")
             model = factory(sc)
@@ -128,31 +166,44 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             model.restore()
         except (ScenarioError, ValueError, RuntimeError) as exc:
             log.error("cannot initialise: %s", exc)
-            bus.publish(name, Error(run=run, name=name, instance=instance, step=None, message=f"init: {exc}"))
+            error(f"init: {exc}")
             return EXIT_FAILED
         obs = np.zeros(len(model.columns))
         model.observe(obs)
-        stepper = _Stepper(model, bus, name, instance, stats, reject, log, obs, inbox)
-        handler[0] = stepper.handle
         bus.publish(name, Ready(run=run, name=name, instance=instance, outputs=y0.tolist(), observe=obs.tolist()))
         log.info("ready in run %r as %s", run, instance)
+    assert model is not None and sc is not None
 
-    # --- stepping: in the subscriber's callback thread, which saves a thread hand-off per step
-    # (about 0.2 ms on loopback); the main thread only waits for stop or the master leaving ----
-    while not pending_steps.empty():  # commands that arrived before the model existed
-        reject(f"step before the handshake ({len(pending_steps.get())} bytes)")
+    # --- stepping: outputs straight to the peers, records in blocks to the master -------------
+    try:
+        Stepper(model, sc, start, bus, instance, stats, control, reject, log, outputs, grants).run()
+    except Ended:
+        pass  # the master's stop (or its leaving) is handled below
+    except PeerLostError as exc:
+        log.error("%s", exc)
+        error(str(exc), blame=exc.peer)
+        time.sleep(0.1)  # let the error leave before the session closes
+        return EXIT_FAILED
+    except CouplingError as exc:
+        # the master's own copy meets the same condition in the records; say it anyway
+        log.error("%s", exc)
+        error(str(exc))
+    except Exception as exc:  # a broken model: report and leave (failure contract)
+        log.exception("step failed")
+        error(str(exc))
+        time.sleep(0.1)
+        return EXIT_FAILED
+
+    # --- wait for the master's stop, say bye ---------------------------------------------------
     last_message = time.monotonic()
     while True:
         try:
             kind, payload = inbox.get(timeout=1.0)
         except queue.Empty:
-            if time.monotonic() - max(last_message, stepper.last_command) > idle_timeout_s:
-                log.error("no command for %.0f s; leaving", idle_timeout_s)
+            if time.monotonic() - last_message > idle_timeout_s:
+                log.error("no stop for %.0f s; leaving", idle_timeout_s)
                 return EXIT_FAILED
             continue
-        last_message = time.monotonic()
-        if kind == "failed":
-            return EXIT_FAILED
         if kind == "master-lost":
             log.error("the master of run %r is gone", run)
             return EXIT_FAILED
@@ -162,92 +213,14 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             except codec.DecodeError as exc:
                 reject(str(exc))
                 continue
-            with stepper.lock:
-                handler[0] = None
-                bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
+            bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
             # give the bye time to leave before the session (and the token) closes
             time.sleep(0.2)
             log.info("stop (%s): %s", stop.status, stop.reason)
             return EXIT_OK if stop.status == "ok" else EXIT_FAILED
-        if kind == "init":
-            reject("init after the handshake")
+        if kind in ("init", "start"):
+            reject(f"{kind}: after the handshake")
 
-
-class _Stepper:
-    """Handles step commands for one initialised model; see the module docstring."""
-
-    def __init__(self, model: Participant, bus: Bus, name: str, instance: str, stats: dict[str, Any],
-                 reject: Callable[[str], None], log: logging.Logger, obs: np.ndarray,
-                 inbox: queue.SimpleQueue[tuple[str, bytes]]) -> None:
-        self.model = model
-        self.bus = bus
-        self.name = name
-        self.instance = instance
-        self.stats = stats
-        self.reject = reject
-        self.log = log
-        self.obs = obs
-        self.inbox = inbox
-        self.lock = threading.Lock()
-        self.current = 0
-        self.saved = 0
-        self.last_seq = -1
-        self.last_command = time.monotonic()
-        self.broken = False
-
-    def handle(self, payload: bytes) -> None:
-        with self.lock:
-            if self.broken:
-                return
-            try:
-                self._handle(payload)
-            except Exception as exc:  # a broken model: report and leave (failure contract)
-                self.broken = True
-                self.log.exception("step failed")
-                self.bus.publish(self.name, Error(run=self.bus.run, name=self.name, instance=self.instance,
-                                                  step=None, message=str(exc)))
-                self.inbox.put(("failed", b""))
-
-    def _handle(self, payload: bytes) -> None:
-        self.last_command = time.monotonic()
-        try:
-            cmd = codec.decode("step", payload, self.bus.run)
-        except codec.DecodeError as exc:
-            self.reject(str(exc))
-            return
-        if cmd.name != self.name or cmd.instance != self.instance:
-            self.reject(f"step {cmd.step} addressed to {cmd.name}/{cmd.instance}")
-            return
-        if cmd.seq <= self.last_seq:
-            self.reject(f"step {cmd.step}: sequence number {cmd.seq} already seen (last {self.last_seq})")
-            return
-        expected = self.saved if cmd.restore else self.current
-        if cmd.micro_index != expected:
-            self.reject(f"step {cmd.step} iteration {cmd.iteration}: starts at micro step {cmd.micro_index}, "
-                        f"the state is at {expected}")
-            return
-        self.last_seq = cmd.seq
-        stats = self.stats
-        stats["commands"] += 1
-        model = self.model
-        t0 = time.perf_counter()
-        if cmd.restore:
-            model.restore()
-            stats["restores"] += 1
-        if cmd.save:
-            model.save()
-            self.saved = cmd.micro_index
-        y = model.step(cmd.micro_index, cmd.n_micro, np.asarray(cmd.inputs, dtype=np.float64))
-        model.observe(self.obs)
-        dt = time.perf_counter() - t0
-        self.current = cmd.micro_index + cmd.n_micro
-        stats["compute_s"] += dt
-        if cmd.iteration == 0:
-            stats["steps"] += 1
-        self.bus.publish(self.name, Result(run=self.bus.run, name=self.name, instance=self.instance, seq=cmd.seq,
-                                           step=cmd.step, iteration=cmd.iteration, t=cmd.t + cmd.h,
-                                           outputs=y.tolist(), work=model.interface_work(),
-                                           observe=self.obs.tolist(), compute_s=dt))
 
 def main(argv: list[str] | None, role: str, template: type[Participant],
          factory: Callable[[Scenario], Participant]) -> int:

@@ -45,7 +45,7 @@ def _v3(check: str = "positive", doc: str = "") -> Field:
     return Field("vec3", check, doc=doc)
 
 
-SCHEMES = ("jacobi", "gauss-seidel", "iterative")
+SCHEMES = ("jacobi", "gauss-seidel", "iterative", "parallel-iterative")
 ACCELERATIONS = ("none", "constant", "aitken", "iqn-ils")
 
 SPEC: dict[str, dict[str, Field]] = {

@@ -24,6 +24,7 @@ import os
 import re
 import socket
 import threading
+import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -167,6 +168,46 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     return conf
 
 
+SPIN_S = 0.002  # how long a wait on the critical path spins before it sleeps
+
+
+class Receiver:
+    """A subscriber read by polling (Zenoh's FIFO channel, no Python callback): no thread hand-off
+    and no GIL taken per message by Zenoh's thread. ``wait`` spins on ``try_recv`` with
+    ``sched_yield`` for up to ``SPIN_S`` (waking a blocked thread on an idle virtual CPU costs
+    ~45 us; a spin without the yield starves the other processes of a 2-core machine), then polls
+    at 50 us, then 1 ms, so a long wait costs no CPU."""
+
+    def __init__(self, sub: Any) -> None:
+        self._sub = sub
+
+    def poll(self) -> bytes | None:
+        sample = self._sub.try_recv()
+        return None if sample is None else sample.payload.to_bytes()
+
+    def wait(self, deadline: float, interrupted: Callable[[], bool] = lambda: False) -> bytes | None:
+        """The next payload, or None at ``deadline`` (time.monotonic) or once ``interrupted()``."""
+        try_recv = self._sub.try_recv
+        sample = try_recv()
+        if sample is not None:
+            return bytes(sample.payload.to_bytes())
+        now = time.monotonic()
+        spin_until = now + SPIN_S
+        slow_after = now + 0.05
+        yield_ = os.sched_yield
+        while True:
+            sample = try_recv()
+            if sample is not None:
+                return bytes(sample.payload.to_bytes())
+            now = time.monotonic()
+            if now >= deadline or interrupted():
+                return None
+            if now < spin_until:
+                yield_()
+            else:
+                time.sleep(5e-5 if now < slow_after else 1e-3)
+
+
 class Bus:
     """One Zenoh session of one process in one run."""
 
@@ -200,6 +241,27 @@ class Bus:
         pub.put(payload)
         for tap in self.taps:
             tap(key, payload, None)
+
+    def sender(self, participant: str, kind: str) -> Callable[[bytes], None]:
+        """A put on one key with its publisher declared once (the data plane's hot path)."""
+        key = self.key(participant, kind)
+        with self._lock:
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = self._pubs[key] = self.session.declare_publisher(
+                    key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+        if self.taps:
+            return lambda payload: self.put(key, payload)
+        return pub.put  # type: ignore[no-any-return]
+
+    def receiver(self, key: str, capacity: int = 1024) -> Receiver:
+        """Polled subscriber of other processes' messages. Declare it well before the first
+        message is due: a put reaches only the subscribers its session knows of already."""
+        # a ring drops the oldest when full: a flood cannot grow memory or block Zenoh's receive
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity),
+                                              allowed_origin=zenoh.Locality.REMOTE)
+        self._entities.append(sub)
+        return Receiver(sub)
 
     def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> None:
         def on_sample(sample: zenoh.Sample) -> None:

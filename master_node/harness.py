@@ -19,11 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import __version__
+from cosim import __version__, algorithms
 from cosim.participant import Participant
 from cosim.scenario import Scenario
 from cosim.timeseries import INDEX, NAMES, TimeSeriesWriter
-from master_node import algorithms
 
 # Which class implements each role; a scenario-level choice later (swap the robot model).
 PARTICIPANTS = {
@@ -86,12 +85,18 @@ def iteration_dtype(master: algorithms.Master) -> np.dtype:
 
 
 def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] | None = None,
-        participants: tuple[Participant, Participant] | None = None, chunk: int = 4096) -> RunResult:
+        participants: tuple[Participant, Participant] | None = None, chunk: int = 4096,
+        started: Callable[[algorithms.Master], None] | None = None,
+        after_step: Callable[[int], None] | None = None) -> RunResult:
+    """``started(master)`` once every participant has its outputs at t = 0; ``after_step(n)``
+    after each accepted macro step, ``n`` of them done (the distributed master grants from it)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     robot, workpiece = participants or (load_participant("robot", sc), load_participant("workpiece", sc))
     master = algorithms.make(robot, workpiece, algorithms.CouplingConfig.from_scenario(sc))
     master.initialize()
+    if started is not None:
+        started(master)
     total = sc.n_macro
     it_dtype = iteration_dtype(master)
     cols = {p.name: np.array([INDEX[c] for c in p.columns]) for p in (robot, workpiece)}
@@ -142,6 +147,8 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
                 its[i, -1] = w_w
                 sum_it += stats.iterations
                 max_it = max(max_it, stats.iterations)
+                if after_step is not None:
+                    after_step(done + i + 1)
             ts.write(rows[:n])
             itw.write(its[:n])
             done += n

@@ -30,16 +30,18 @@ import uuid
 from pathlib import Path
 
 from cosim import codec
+from cosim.algorithms import CouplingError
 from cosim.progress import Progress
 from cosim.rundir import write_json, write_run_dir
 from cosim.scenario import ScenarioError, load
 from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, process_config
 from master_node import harness
-from master_node.algorithms import CouplingError
-from master_node.remote import ParticipantLostError, RemoteParticipant
-from schemas.messages import Announce, Stop
+from master_node.remote import Checked, Inbox, ParticipantLostError
+from schemas.messages import Announce, Grant, Peer, Start, Stop
 
 ROLES = ("robot", "workpiece")
+BATCH = 64  # records per results message: the master checks behind the data plane, in blocks
+WINDOW = 2048  # macro steps the participants may run ahead of the master's checks
 log = logging.getLogger("cosim.master")
 
 
@@ -97,7 +99,31 @@ def router_answers(bus: Bus, timeout_s: float) -> str | None:
     return None
 
 
-def lost_report(bus: Bus, proxies: dict[str, RemoteParticipant], router: str | None) -> str:
+class Granter:
+    """Start messages and grants: the participants step on their own within a window of macro
+    steps ahead of the master's checks, which bounds what is in flight (and the master's inbox)."""
+
+    def __init__(self, bus: Bus, members: dict[str, Checked], total: int, step_timeout_s: float) -> None:
+        self.bus = bus
+        self.members = members
+        self.total = total
+        self.timeout = step_timeout_s
+        self.granted = min(WINDOW, total)
+
+    def started(self, master: object) -> None:
+        peers = [Peer(name=m.name, instance=m.instance, inputs=codec.ports(m.inputs), outputs=codec.ports(m.outputs),
+                      y0=[] if m.y0 is None else m.y0.tolist()) for m in self.members.values()]
+        for m in self.members.values():
+            self.bus.publish(m.name, Start(run=self.bus.run, name=m.name, instance=m.instance, participants=peers,
+                                           grant=self.granted, batch=BATCH, step_timeout_s=self.timeout))
+
+    def after_step(self, done: int) -> None:
+        if done + WINDOW // 2 > self.granted and self.granted < self.total:
+            self.granted = min(done + WINDOW, self.total)
+            self.bus.publish("master", Grant(run=self.bus.run, upto=self.granted))
+
+
+def lost_report(bus: Bus, proxies: dict[str, Checked], router: str | None) -> str:
     """After one participant was lost: which are unreachable with it, and whether this process
     still has a Zenoh network at all (a router stopped or unplugged takes every participant with
     it; the first one the master waited for is only the first to be noticed). ``router``: the
@@ -184,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                               + (["--reference", args.reference] if args.reference else [])))
     for feed in observers:
         bus.taps.append(feed.tap)
-    proxies: dict[str, RemoteParticipant] = {}
+    proxies: dict[str, Checked] = {}
+    inbox = Inbox(bus, log)
     status, reason, code = "error", "", 1
     result = None
     start = time.perf_counter()
@@ -205,17 +232,19 @@ def main(argv: list[str] | None = None) -> int:
         announced = collect(bus, args.init_timeout)
         router = router_answers(bus, 1.0)
         for name in ROLES:
-            proxies[name] = RemoteParticipant(bus, announced[name], sc.data, sc.micro_step, args.step_timeout,
-                                              args.init_timeout, log)
+            proxies[name] = Checked(inbox, announced[name], sc.data, sc.micro_step, args.step_timeout,
+                                    args.init_timeout)
 
         def on_liveliness(key: str, alive: bool) -> None:
             parts = key.split("/")  # cosim/<run>/<name>/alive/<instance>
             if len(parts) == 5 and not alive and parts[2] in proxies and parts[4] == proxies[parts[2]].instance:
-                proxies[parts[2]].lost("its liveliness token left the network")
+                inbox.lost(parts[2], "its liveliness token left the network")
 
         bus.watch_liveliness(bus.key("*", "alive/*"), on_liveliness)
         progress = Progress("master", sc.n_macro, enabled=not args.quiet)
-        result = harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]))
+        granter = Granter(bus, proxies, sc.n_macro, args.step_timeout)
+        result = harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]),
+                             started=granter.started, after_step=granter.after_step)
         finishing[0] = True
         progress.close()
         status, reason, code = "ok", "run complete", 0
@@ -236,14 +265,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
             deadline = time.monotonic() + (2.0 if code == 0 else 0.0 if network_gone else 0.5)
-            stats = {name: p.collect_bye(deadline) for name, p in proxies.items()}
+            stats = inbox.collect_byes(deadline)
         finally:
             bus.close(timeout_s=2.0 if code == 0 else 0.5)
             for feed in observers:
                 feed.close()
     wall = time.perf_counter() - start
     summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
-    summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3),
+    summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3), rejected=inbox.rejected,
                    participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
                                  for n, p in proxies.items()})
     write_json(out / "summary.json", summary)

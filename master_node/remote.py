@@ -1,8 +1,14 @@
-"""The master's view of a participant in another process: the same interface as a local one.
+"""The master's view of participants in other processes: the same interface as local ones.
 
-``save``/``restore`` do not cost a round trip: they become flags on the next step command.
-``begin_step`` publishes the command, ``end_step`` waits for the matching result, bounded by
-the step deadline and cut short by the participant's liveliness token leaving.
+Outputs go from participant to participant (cosim.dataplane); the master runs its own copy of
+the algorithm on :class:`Checked` participants, whose ``end_step`` takes the next record that
+participant sent (in blocks, behind the data plane) and checks it against what this copy
+computed: the same step, iteration, save/restore and micro steps, and bit for bit the input
+polynomial the master's copy built from the other participants' recorded outputs. So every
+exchange of the data plane is checked, and the time series is written from checked records.
+
+All participants' messages arrive in one :class:`Inbox`, so that whichever participant the
+master's copy waits for, an error or a lost token of any other ends the wait at once.
 """
 
 from __future__ import annotations
@@ -10,100 +16,175 @@ from __future__ import annotations
 import logging
 import queue
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from cosim import codec
+from cosim import codec, records
+from cosim.algorithms import CouplingError
 from cosim.participant import Participant, Port
 from cosim.transport import Bus
-from master_node.algorithms import CouplingError
-from schemas.messages import Announce, Init, Step
+from schemas.messages import Announce, Init
+
+DEADLINE_SLACK_S = 0.5  # records arrive in blocks every FLUSH_AGE_S at most; the master waits this much longer
 
 
 class ParticipantLostError(CouplingError):
     """A participant died, stopped answering or reported an error."""
 
 
-class RemoteParticipant(Participant):
-    def __init__(self, bus: Bus, announce: Announce, scenario: dict[str, Any], micro_step: float,
-                 step_timeout_s: float, init_timeout_s: float, log: logging.Logger) -> None:
+class Inbox:
+    """Every message of every participant to the master, in arrival order."""
+
+    def __init__(self, bus: Bus, log: logging.Logger) -> None:
         self.bus = bus
+        self.log = log
+        self.queue: queue.SimpleQueue[tuple[str, str, Any]] = queue.SimpleQueue()
+        self.members: dict[str, Checked] = {}
+        self.rejected = 0
+        self._logged: set[tuple[str, str]] = set()
+
+    def add(self, member: Checked) -> None:
+        self.members[member.name] = member
+        for kind in ("ready", "results", "error", "bye"):
+            self.bus.subscribe(self.bus.key(member.name, kind), self._into(member.name, kind))
+
+    def _into(self, name: str, kind: str) -> Callable[[str, bytes], None]:
+        return lambda key, payload: self.queue.put((name, kind, payload))
+
+    def lost(self, name: str, reason: str) -> None:
+        """From the liveliness watcher."""
+        self.members[name].gone = True
+        self.queue.put((name, "lost", reason))
+
+    def _reject(self, name: str, kind: str, reason: str) -> None:
+        self.rejected += 1
+        if (name, kind) not in self._logged:  # once per kind and sender; the rest is counted
+            self._logged.add((name, kind))
+            self.log.warning("rejected %s from %s: %s", kind, name, reason)
+
+    def wait(self, member: Checked, kind: str, deadline: float, what: str) -> Any:
+        """Dispatch messages until ``member`` has one of ``kind`` (``ready``: returned; ``results``:
+        its record queue is not empty). Any participant's error or loss raises."""
+        while not (kind == "results" and member.pending):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ParticipantLostError(f"{member.name} did not answer {what} within "
+                                           f"{member.timeout if kind == 'results' else member.init_timeout:g} s")
+            try:
+                name, got, payload = self.queue.get(timeout=left)
+            except queue.Empty:
+                continue
+            sender = self.members[name]
+            if got == "lost":
+                sender.lost_seen = True
+                raise ParticipantLostError(f"{name} was lost during {what} ({payload})")
+            try:
+                msg = codec.decode(got, payload, self.bus.run)
+            except codec.DecodeError as exc:
+                self._reject(name, got, str(exc))
+                continue
+            if msg.instance != sender.instance or msg.name != name:
+                self._reject(name, got, f"from instance {msg.instance} as {msg.name}, expected {sender.instance}")
+                continue
+            if got == "error":
+                if msg.blame in self.members and msg.blame != name:
+                    raise ParticipantLostError(f"{msg.message} (reported by {name} during {what})")
+                raise ParticipantLostError(f"{name} failed during {what}: {msg.message}")
+            if got == "bye":
+                sender.bye = msg.stats
+            elif got == "results":
+                try:
+                    sender.take(msg)
+                except (records.RecordError, CouplingError) as exc:
+                    self._reject(name, got, str(exc))
+            elif got == "ready":
+                if sender is member and kind == "ready":
+                    return msg
+                self._reject(name, got, "not expected now")
+        return None
+
+    def collect_byes(self, deadline: float) -> dict[str, dict[str, Any] | None]:
+        """The participants' statistics, as far as they say bye before ``deadline``. A bye comes
+        after a participant's last records and before its token leaves, on the same route."""
+        while any(m.bye is None and not m.lost_seen for m in self.members.values()):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                name, got, payload = self.queue.get(timeout=left)
+            except queue.Empty:
+                break
+            member = self.members[name]
+            if got == "lost":
+                member.lost_seen = True
+            elif got == "bye":
+                try:
+                    bye = codec.decode("bye", payload, self.bus.run)
+                except codec.DecodeError:
+                    continue
+                if bye.instance == member.instance:
+                    member.bye = bye.stats
+        return {name: None if m.bye is None else {"steps": m.bye.steps, "commands": m.bye.commands,
+                                                   "restores": m.bye.restores, "rejected": m.bye.rejected,
+                                                   "compute_s": m.bye.compute_s}
+                for name, m in self.members.items()}
+
+
+class Checked(Participant):
+    """A participant in another process, as the master's copy of the algorithm sees it."""
+
+    def __init__(self, inbox: Inbox, announce: Announce, scenario: dict[str, Any], micro_step: float,
+                 step_timeout_s: float, init_timeout_s: float) -> None:
+        self.inbox = inbox
+        self.bus = inbox.bus
         self.name = announce.name
         self.instance = announce.instance
         self.inputs = tuple(Port(p.name, p.unit, p.size) for p in announce.inputs)
         self.outputs = tuple(Port(p.name, p.unit, p.size) for p in announce.outputs)
         self.columns = tuple(announce.columns)
+        self.sizes = (sum(p.size for p in self.inputs), sum(p.size for p in self.outputs), len(self.columns))
         self.micro_step = micro_step
         self.timeout = step_timeout_s
-        self.scenario = scenario
         self.init_timeout = init_timeout_s
-        self.log = log
-        self.inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
-        self._save = False
-        self._restore = False
-        self._seq = 0
-        self._macro = 0
-        self._iteration = 0
-        self._pending: Step | None = None
-        self._observe = np.zeros(len(self.columns))
+        self.scenario = scenario
+        self.y0: np.ndarray | None = None
+        self.pending: deque[tuple[Any, int]] = deque()  # (block columns, row) not yet checked
+        self._save = self._restore = False
+        self._macro = self._iteration = 0
+        self._expect: tuple[int, int, np.ndarray] | None = None
+        self._observe: np.ndarray = np.zeros(len(self.columns))
         self._work = 0.0
         self.compute_s = 0.0
-        self.rejected = 0
         self.gone = False
-        self.lost_seen = False  # the "lost" event was taken from the inbox already
-        for kind in ("ready", "result", "error", "bye"):
-            bus.subscribe(bus.key(self.name, kind), self._into_inbox(kind))
+        self.lost_seen = False
+        self.bye: Any = None
+        inbox.add(self)
 
-    def _into_inbox(self, kind: str) -> Callable[[str, bytes], None]:
-        return lambda key, payload: self.inbox.put((kind, payload))
-
-    def lost(self, reason: str) -> None:
-        """Called from the liveliness watcher."""
-        self.gone = True
-        self.inbox.put(("lost", reason))
-
-    def _wait(self, kind: str, timeout: float, what: str, seq: int | None = None) -> Any:
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise ParticipantLostError(f"{self.name} did not answer {what} within {timeout:g} s")
-            try:
-                got, payload = self.inbox.get(timeout=left)
-            except queue.Empty:
-                continue
-            if got == "lost":
-                self.lost_seen = True
-                raise ParticipantLostError(f"{self.name} was lost during {what} ({payload})")
-            if got == "bye":
-                continue
-            try:
-                msg = codec.decode(got, payload, self.bus.run)
-            except codec.DecodeError as exc:
-                self.rejected += 1
-                self.log.warning("rejected from %s: %s", self.name, exc)
-                continue
-            if msg.instance != self.instance:
-                self.rejected += 1
-                self.log.warning("rejected %s from another %s instance %s", got, self.name, msg.instance)
-                continue
-            if got == "error":
-                raise ParticipantLostError(f"{self.name} failed during {what}: {msg.message}")
-            if got != kind or (seq is not None and msg.seq != seq):
-                self.rejected += 1
-                self.log.warning("rejected %s from %s while waiting for %s", got, self.name, what)
-                continue
-            return msg
+    def take(self, msg: Any) -> None:
+        """A block of records: checked for its layout, queued for the algorithm's calls."""
+        if (msg.n_inputs, msg.n_outputs, msg.n_observe) != self.sizes:
+            raise records.RecordError(f"records of sizes {(msg.n_inputs, msg.n_outputs, msg.n_observe)}, the "
+                                      f"announced ports say {self.sizes}")
+        rows = records.unpack(msg)
+        block = (rows["step"].tolist(), rows["iteration"].tolist(), rows["flags"].tolist(),
+                 rows["micro_index"].tolist(), rows["n_micro"].tolist(), rows["input_rows"].tolist(),
+                 rows["inputs"], rows["outputs"], rows["observe"], rows["work"].tolist(), rows["compute_s"].tolist())
+        self.pending.extend((block, i) for i in range(len(rows)))
 
     def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
         """The handshake's init/ready exchange: the scenario out, the outputs at t = 0 back."""
         self.bus.publish(self.name, Init(run=self.bus.run, name=self.name, instance=self.instance,
                                          scenario=self.scenario, u0=None if u0 is None else u0.tolist()))
-        ready = self._wait("ready", self.init_timeout, "initialisation")
+        ready = self.inbox.wait(self, "ready", time.monotonic() + self.init_timeout, "initialisation")
+        if len(ready.outputs) != self.sizes[1] or len(ready.observe) != self.sizes[2]:
+            raise ParticipantLostError(f"{self.name}'s ready has {len(ready.outputs)} outputs and "
+                                       f"{len(ready.observe)} observed values, its announcement {self.sizes[1:]}")
         self._observe[:] = ready.observe
-        return np.asarray(ready.outputs, dtype=np.float64)
+        self.y0 = np.asarray(ready.outputs, dtype=np.float64)
+        return self.y0
 
     def save(self) -> None:
         self._save = True
@@ -117,48 +198,36 @@ class RemoteParticipant(Participant):
         else:
             self._iteration = 0
             self._macro = step // n_micro
-        self._seq += 1
-        cmd = Step(run=self.bus.run, name=self.name, instance=self.instance, seq=self._seq, step=self._macro,
-                   iteration=self._iteration, micro_index=step, n_micro=n_micro, t=step * self.micro_step,
-                   h=n_micro * self.micro_step, save=self._save, restore=self._restore, inputs=coeffs.tolist())
-        self._save = self._restore = False
-        self._pending = cmd
-        self.bus.publish(self.name, cmd)
+        self._expect = (step, n_micro, coeffs)
 
     def end_step(self) -> np.ndarray:
-        cmd = self._pending
-        assert cmd is not None, "end_step without begin_step"
-        self._pending = None
-        res = self._wait("result", self.timeout, f"step {cmd.step} (t = {cmd.t:.6g} s, iteration {cmd.iteration})",
-                         seq=cmd.seq)
-        self._observe[:] = res.observe
-        self._work = res.work
-        self.compute_s += res.compute_s
-        return np.asarray(res.outputs, dtype=np.float64)
+        assert self._expect is not None, "end_step without begin_step"
+        step, n_micro, coeffs = self._expect
+        macro, iteration = self._macro, self._iteration
+        flags = (records.SAVE if self._save else 0) | (records.RESTORE if self._restore else 0)
+        self._save = self._restore = False
+        if not self.pending:
+            what = f"step {macro} (t = {step * self.micro_step:.6g} s, iteration {iteration})"
+            self.inbox.wait(self, "results", time.monotonic() + self.timeout + DEADLINE_SLACK_S, what)
+        block, i = self.pending.popleft()
+        steps, iterations, flag_col, micro, nmic, rows, inputs, outputs, observe, work, compute = block
+        if (steps[i], iterations[i], flag_col[i], micro[i], nmic[i]) != (macro, iteration, flags, step, n_micro):
+            raise CouplingError(f"{self.name}'s record says step {steps[i]} iteration {iterations[i]} (flags "
+                                f"{flag_col[i]}, micro steps {micro[i]}+{nmic[i]}); the master's copy of the algorithm "
+                                f"took step {macro} iteration {iteration} (flags {flags}, micro steps {step}+{n_micro})")
+        used = inputs[i][:rows[i]]
+        if used.shape != coeffs.shape or used.tobytes() != coeffs.tobytes():
+            diff = float(np.max(np.abs(used - coeffs))) if used.shape == coeffs.shape else float("nan")
+            raise CouplingError(f"{self.name} stepped step {macro} iteration {iteration} with inputs that differ from "
+                                f"the ones the master computed from the recorded outputs (max |difference| "
+                                f"{diff:.3g}): the data plane delivered something else")
+        self._observe = observe[i]
+        self._work = work[i]
+        self.compute_s += compute[i]
+        return np.array(outputs[i])
 
     def observe(self, out: np.ndarray) -> None:
         out[:] = self._observe
 
     def interface_work(self) -> float:
-        return self._work
-
-    def collect_bye(self, deadline: float) -> dict[str, Any] | None:
-        """The participant's statistics, if it says bye before ``deadline`` (time.monotonic). Its
-        bye comes before its liveliness token leaves, so the inbox is read in order."""
-        while not self.lost_seen and (left := deadline - time.monotonic()) > 0:
-            try:
-                got, payload = self.inbox.get(timeout=left)
-            except queue.Empty:
-                break
-            if got == "lost":
-                return None
-            if got != "bye":
-                continue
-            try:
-                bye = codec.decode("bye", payload, self.bus.run)
-            except codec.DecodeError:
-                continue
-            if bye.instance == self.instance:
-                return {"steps": bye.stats.steps, "commands": bye.stats.commands, "restores": bye.stats.restores,
-                        "rejected": bye.stats.rejected, "compute_s": bye.stats.compute_s}
-        return None
+        return float(self._work)

@@ -1,4 +1,4 @@
-"""Message definitions of the bus, version 1. One class per message; the codec
+"""Message definitions of the bus, version 2. One class per message; the codec
 (``cosim.codec``) decodes into them with full validation, and ``schemas/<type>.schema.json``
 (JSON Schema, written by ``python -m schemas``) is generated from them for MCAP and for people.
 
@@ -8,15 +8,15 @@ per field. Times in seconds, forces in newtons, positions in metres.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import msgspec
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class Message(msgspec.Struct, tag_field="type", forbid_unknown_fields=True, kw_only=True):
-    schema_version: Literal[1] = 1  # SCHEMA_VERSION
+    schema_version: Literal[2] = 2  # SCHEMA_VERSION
     run: str
 
 
@@ -58,36 +58,64 @@ class Ready(Message, tag="ready"):
     observe: list[float]
 
 
-class Step(Message, tag="step"):
-    """Advance one macro step from t to t + h, or repeat it (restore first)."""
+class Peer(msgspec.Struct, forbid_unknown_fields=True):
+    """One participant of the run as the master accepted it, with its outputs at t = 0."""
 
     name: str
     instance: str
-    seq: int  # master's sequence number of this command
-    step: int  # macro step index n, t = n h
+    inputs: list[Port]
+    outputs: list[Port]
+    y0: list[float]  # outputs at t = 0
+
+
+class Start(Message, tag="start"):
+    """After every ``ready``: who is in the run (each participant checks its peers' messages
+    against these instances) and how far it may step before the next grant."""
+
+    name: str  # the recipient
+    instance: str
+    participants: list[Peer]  # every participant, in the master's order
+    grant: int  # macro steps 0 .. grant - 1 may be taken
+    batch: int  # at most this many records per ``results`` message
+    step_timeout_s: float  # how long to wait for a peer's output before blaming it
+
+
+class Grant(Message, tag="grant"):
+    """The master lets every participant step up to (not including) macro step ``upto``."""
+
+    upto: int
+
+
+class Output(Message, tag="output"):
+    """The data plane: a participant's outputs at t + h of one attempt at a macro step, to its
+    peers directly (the master is not on this path)."""
+
+    name: str
+    instance: str
+    step: int  # macro step index n, the outputs are at (n + 1) h
     iteration: int  # 0 for the first attempt
-    micro_index: int  # micro step index of t
-    n_micro: int
-    t: float
-    h: float
-    save: bool
-    restore: bool
-    inputs: list[list[float]]  # row i multiplies s**i, s = (t' - t) / h; columns in port order
+    outputs: list[float]
 
 
-class Result(Message, tag="result"):
-    """Outputs at t + h for the step command with the same seq."""
+RECORD_LAYOUT = (
+    "packed little-endian records, one per attempt at a macro step (cosim.records.record_dtype): "
+    "seq int64, step int64, iteration int32, flags int32 (1 save, 2 restore), micro_index int64, n_micro int32, "
+    "input_rows int32, t float64 (end of the step, s), work float64 (J), compute_s float64, "
+    "inputs float64[3][n_inputs] (row i multiplies s**i, s = (t' - t) / h; rows past input_rows are 0), "
+    "outputs float64[n_outputs], observe float64[n_observe] (the announced columns)")
+
+
+class Results(Message, tag="results"):
+    """A block of one participant's step records, to the master (verification, time series) and
+    into the recording: every attempt, iterations included, with the inputs it used."""
 
     name: str
     instance: str
-    seq: int
-    step: int
-    iteration: int
-    t: float  # end of the step
-    outputs: list[float]
-    work: float  # J: interface work over the step as this side saw it
-    observe: list[float]
-    compute_s: float  # time spent stepping the model
+    n_inputs: int  # input components recorded per coefficient row (0: no inputs recorded, e.g. mono)
+    n_outputs: int
+    n_observe: int
+    count: int
+    data: Annotated[bytes, msgspec.Meta(description=RECORD_LAYOUT)]
 
 
 class Stop(Message, tag="stop"):
@@ -120,9 +148,10 @@ class Error(Message, tag="error"):
     instance: str
     step: int | None
     message: str
+    blame: str | None = None  # the peer this participant waited for in vain, if that is the error
 
 
 TYPES: dict[str, type[Message]] = {
-    "announce": Announce, "init": Init, "ready": Ready, "step": Step, "result": Result, "stop": Stop,
-    "bye": Bye, "error": Error,
+    "announce": Announce, "init": Init, "ready": Ready, "start": Start, "grant": Grant, "output": Output,
+    "results": Results, "stop": Stop, "bye": Bye, "error": Error,
 }

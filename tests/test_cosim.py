@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim import monolithic, scenario, timeseries
+from cosim import algorithms, monolithic, scenario, timeseries
 from cosim.cli import main
-from master_node import algorithms, harness
+from master_node import harness
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -98,6 +98,38 @@ def test_accelerators_on_the_strongly_coupled_scenario(tmp_path: Path) -> None:
     for acc in ("constant", "aitken", "iqn-ils"):
         other = timeseries.read(tmp_path / acc)
         assert max(np.abs(other[q] - ref[q]).max() for q in timeseries.DOFS) < 1e-9
+
+
+def test_parallel_iterative_converges_to_the_monolithic_step(tmp_path: Path) -> None:
+    """Parallel-implicit (both step at once, fixed point on the stacked coupling vector), h = micro
+    step, tight tolerances: the short run within 1e-12 m of the monolithic reference (measured
+    1.3e-16 m, 3.75 iterations per step against 2.46 for the serial scheme: a parallel fixed point
+    contracts by the product of both couplings per two iterations)."""
+    sc = scenario.load(SHORT, ["cosim.scheme=parallel-iterative", "cosim.macro_step_s=1e-5", *TIGHT])
+    monolithic.run(sc, tmp_path / "mono")
+    result = harness.run(sc, tmp_path / "cosim")
+    mono, cs = timeseries.read(tmp_path / "mono"), timeseries.read(tmp_path / "cosim")
+    worst = max(float(np.abs(cs[q] - mono[q]).max()) for q in timeseries.DOFS)
+    assert worst <= 1e-12, f"largest dof difference {worst:.3e} m"
+    assert result.not_converged == 0 and 2.5 <= result.mean_iterations <= 5
+
+
+def test_iqn_ils_on_the_stacked_vector_of_the_parallel_scheme(tmp_path: Path) -> None:
+    """On the strongly coupled scenario the parallel fixed point needs ~2x the serial iterations
+    (measured 17.8 against 9.1); IQN-ILS on both signals at once brings it to 7.7 (preCICE's
+    recommendation for parallel coupling), to the serial scheme's solution within 1e-9 m."""
+    means = {}
+    for acc in ("none", "iqn-ils"):
+        sc = scenario.load(LIGHT, ["cosim.scheme=parallel-iterative", f"cosim.acceleration={acc}"])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", algorithms.ConvergenceWarning)
+            result = harness.run(sc, tmp_path / acc)
+        assert result.not_converged == 0, acc
+        means[acc] = result.mean_iterations
+    assert means["iqn-ils"] < 0.6 * means["none"], means
+    harness.run(scenario.load(LIGHT), tmp_path / "serial")
+    serial, parallel = timeseries.read(tmp_path / "serial"), timeseries.read(tmp_path / "iqn-ils")
+    assert max(np.abs(parallel[q] - serial[q]).max() for q in timeseries.DOFS) < 1e-9
 
 
 def test_restore_then_repeat_is_bit_identical() -> None:

@@ -21,7 +21,7 @@ import pytest
 from cosim import codec, scenario
 from cosim.transport import Bus, config, free_port
 from master_node import harness
-from schemas.messages import Announce, Port, Step
+from schemas.messages import SCHEMA_VERSION, Announce, Output, Port
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ROOT / "scenarios" / "short.toml"
@@ -98,9 +98,13 @@ def wait_for(predicate, timeout: float, what: str) -> None:  # type: ignore[no-u
         time.sleep(0.05)
 
 
-@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel", "iterative"])
+@pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel", "iterative", "parallel-iterative:iqn-ils",
+                                    "iterative:aitken"])
 def test_launch_is_bit_identical_to_in_process(scheme: str, tmp_path: Path) -> None:
-    sets = (f"cosim.scheme={scheme}", "cosim.macro_step_s=2e-4")
+    """Each participant process runs its own copy of the algorithm and the master a third, fed
+    from the records: the same bits as one process running it once."""
+    scheme, _, acc = scheme.partition(":")
+    sets = (f"cosim.scheme={scheme}", "cosim.macro_step_s=2e-4", f"cosim.acceleration={acc or 'none'}")
     out = tmp_path / "launch"
     cmd = [PY, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet"]
     for kv in sets:
@@ -113,6 +117,9 @@ def test_launch_is_bit_identical_to_in_process(scheme: str, tmp_path: Path) -> N
     for name in ("robot", "workpiece"):
         bye = summary["participants"][name]["bye"]
         assert bye["steps"] == 2250 and bye["rejected"] == 0
+    assert summary["rejected"] == 0
+    its = np.load(out / "iterations.npy")
+    assert summary["participants"]["robot"]["bye"]["commands"] == int(its["iterations"].sum())
 
 
 def test_two_runs_share_a_router_without_interfering(procs: Procs, tmp_path: Path) -> None:
@@ -180,38 +187,51 @@ def test_a_second_participant_with_the_same_name_is_refused(procs: Procs, tmp_pa
     assert_identical(out, in_process(tmp_path, *sets))
 
 
-def test_garbled_foreign_and_out_of_order_messages_are_rejected(procs: Procs, tmp_path: Path) -> None:
+def _instance(procs: Procs, master: str, name: str) -> str:
+    for line in procs.log(master).splitlines():
+        if f"{name} joined: instance " in line:
+            return line.split("instance ", 1)[1].split(",", 1)[0]
+    raise AssertionError(f"{name} never joined")
+
+
+def test_garbled_foreign_and_replayed_messages_are_rejected(procs: Procs, tmp_path: Path) -> None:
+    """A process of the same network puts garbage, other runs' messages, a stranger's outputs and
+    a replay of the robot's own first output on the data plane (the workpiece reads it), and the
+    same on the robot's results to the master: each is refused and counted, the run is unchanged."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out"
-    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.1")
+    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.45")
     ps = start_run(procs, "noise", out, *sets, endpoint=endpoint)
     wait_for(lambda: _stepping(out), 120, "the run to step")
     bus = Bus("noise", config("peer", [], [endpoint]))
     try:
         time.sleep(0.5)  # let the session join
-        good = Step(run="noise", name="robot", instance="?", seq=10**9, step=0, iteration=0, micro_index=0,
-                    n_micro=1, t=0.0, h=1e-5, save=False, restore=False, inputs=[[0.0, 0.0, 0.0]])
+        good = Output(run="noise", name="robot", instance="?", step=10**9, iteration=0, outputs=[0.0] * 6)
+        replay = Output(run="noise", name="robot", instance=_instance(procs, "master-noise", "robot"), step=0,
+                        iteration=0, outputs=[1.0] * 6)
         payloads = [
-            b"\x00\xffnot json",                                             # garbled
-            codec.encode(good)[:40],                                         # truncated
-            codec.encode(Step(**{**_fields(good), "run": "someone-else"})),  # another run
-            codec.encode(good),                                              # wrong instance, out of order
-            b'{"type":"step","schema_version":7,"run":"noise"}',             # another schema version
+            b"\x00\xffnot json",                                                 # garbled
+            codec.encode(good)[:40],                                             # truncated
+            codec.encode(Output(**{**_fields(good), "run": "someone-else"})),   # another run
+            codec.encode(good),                                                  # a stranger's instance
+            b'{"type":"output","schema_version":7,"run":"noise"}',               # another schema version
+            codec.encode(replay),                                                # the robot's step 0, again
         ]
         for payload in payloads:
-            bus.put(bus.key("robot", "step"), payload)
-            bus.put(bus.key("robot", "result"), payload)
+            bus.put(bus.key("robot", "output"), payload)
+            bus.put(bus.key("robot", "results"), payload)
         time.sleep(0.5)
     finally:
         bus.close()
     assert wait_all(ps, 240) == {"master": 0, "robot": 0, "workpiece": 0}
     assert_identical(out, in_process(tmp_path, *sets))
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["participants"]["robot"]["bye"]["rejected"] == len(payloads)
-    assert "rejected" in procs.log("robot-noise")
+    assert summary["participants"]["workpiece"]["bye"]["rejected"] == len(payloads)
+    assert summary["rejected"] == len(payloads)
+    assert "rejected" in procs.log("workpiece-noise")
 
 
-def _fields(msg: Step) -> dict:
+def _fields(msg: Output) -> dict:
     return {f: getattr(msg, f) for f in msg.__struct_fields__}
 
 
@@ -228,7 +248,8 @@ def test_handshake_refuses_a_bad_announcement(problem: str, procs: Procs, tmp_pa
                        inputs=[Port("force", "N", 3)], outputs=[Port("position", "m", 3), Port("velocity", "m/s", 3)],
                        columns=[], capabilities=[])
         if problem == "schema":
-            payload = codec.encode(ann).replace(b'"schema_version":1', b'"schema_version":2')
+            payload = codec.encode(ann).replace(f'"schema_version":{SCHEMA_VERSION}'.encode(),
+                                                f'"schema_version":{SCHEMA_VERSION + 1}'.encode())
             bus.put(bus.key("robot", "announce"), payload)
         else:
             procs.start("workpiece", "-m", "workpiece_node", "--run", "hs", "--connect", endpoint)

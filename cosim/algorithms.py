@@ -9,6 +9,13 @@ robot's outputs are the workpiece's inputs and the other way round (checked port
   outputs interpolated linearly over the step.
 - ``Iterative``: Gauss-Seidel repeated from restored states until two successive iterations
   agree within per-signal tolerances (the paper's scheme), with optional acceleration.
+- ``ParallelIterative``: Jacobi repeated from restored states (preCICE's parallel-implicit): both
+  step at once on predicted inputs; the fixed point is on the stacked coupling vector of both,
+  so an iteration costs one exchange, and IQN-ILS sees both signals.
+
+Every decision an algorithm takes depends only on the outputs it was given, in a fixed order of
+floating-point operations: two copies of it fed the same outputs take the same decisions. That is
+what lets each participant process run its own copy and exchange outputs directly (cosim.node).
 """
 
 from __future__ import annotations
@@ -20,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cosim import acceleration
 from cosim.participant import Participant, Port, port_size
 from cosim.scenario import Scenario
-from master_node import acceleration
 
 
 class CouplingError(RuntimeError):
@@ -151,6 +158,14 @@ class Master:
             start += port.size
         return out
 
+    def _not_converged(self, k: int, residual: np.ndarray) -> None:
+        self.not_converged += 1
+        msg = (f"macro step at t = {self.step * self.robot.micro_step:.6g} s not converged after {k} iterations "
+               f"(residual / tolerance = {residual.max():.3g})")
+        if self.cfg.strict:
+            raise CouplingError(msg)
+        warnings.warn(msg, ConvergenceWarning, stacklevel=3)
+
     def advance(self) -> StepStats:
         raise NotImplementedError
 
@@ -222,20 +237,68 @@ class Iterative(Master):
             second.restore()
             coeffs = interpolation_coeffs(start_second, x)
         if not converged:
-            self.not_converged += 1
-            msg = (f"macro step at t = {self.step * first.micro_step:.6g} s not converged after {k} iterations "
-                   f"(residual / tolerance = {residual.max():.3g})")
-            if cfg.strict:
-                raise CouplingError(msg)
-            warnings.warn(msg, ConvergenceWarning, stacklevel=2)
+            self._not_converged(k, residual)
         self._accept({first.name: y1, second.name: y2})
         return StepStats(k, residual, converged)
 
 
+class ParallelIterative(Master):
+    """Repeat the Jacobi step from restored states until each participant's outputs match the
+    inputs the other was given (the predictions at t + h) within per-signal tolerances. The
+    predictions of both signals form one vector, updated by the acceleration as a whole."""
+
+    def __init__(self, robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> None:
+        super().__init__(robot, workpiece, cfg)
+        self.order = (self.first, self.second)
+        scale = np.concatenate([self.tolerance[p.name] for p in self.order])
+        self.acc = acceleration.make(cfg.acceleration, scale, cfg.relaxation, cfg.iqn_reuse)
+        self.split = port_size(self.first.outputs)
+
+    def advance(self) -> StepStats:
+        cfg = self.cfg
+        n = cfg.n_micro
+        a, b = self.order
+        a.save()
+        b.save()
+        self.acc.start_step()
+        c_a = self._inputs_extrapolated(a)  # a's inputs: b's outputs, predicted
+        c_b = self._inputs_extrapolated(b)
+        x = np.concatenate([c_b.sum(axis=0), c_a.sum(axis=0)])  # predictions of (a's, b's) outputs at s = 1
+        start_a, start_b = self.latest(a), self.latest(b)
+        residual = np.full(len(a.outputs) + len(b.outputs), np.inf)
+        converged = False
+        k = 0
+        while True:
+            a.begin_step(self.step, n, c_a)
+            b.begin_step(self.step, n, c_b)
+            y_a = a.end_step()
+            y_b = b.end_step()
+            k += 1
+            y = np.concatenate([y_a, y_b])
+            residual = np.concatenate([self._signal_residual(a, y_a - x[:self.split], y_a),
+                                       self._signal_residual(b, y_b - x[self.split:], y_b)])
+            if residual.max() <= 1.0:
+                converged = True
+                break
+            if k >= cfg.max_iterations or not np.all(np.isfinite(residual)):
+                break
+            x = self.acc.update(x, y)
+            a.restore()
+            b.restore()
+            c_a = interpolation_coeffs(start_b, x[self.split:])
+            c_b = interpolation_coeffs(start_a, x[:self.split])
+        if not converged:
+            self._not_converged(k, residual)
+        self._accept({a.name: y_a, b.name: y_b})
+        return StepStats(k, residual, converged)
+
+
 def make(robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> Master:
-    cls = {"jacobi": Jacobi, "gauss-seidel": GaussSeidel, "iterative": Iterative}[cfg.scheme]
+    cls = {"jacobi": Jacobi, "gauss-seidel": GaussSeidel, "iterative": Iterative,
+           "parallel-iterative": ParallelIterative}[cfg.scheme]
     return cls(robot, workpiece, cfg)
 
 
-__all__ = ["CouplingConfig", "Master", "Jacobi", "GaussSeidel", "Iterative", "StepStats", "make", "port_size",
+__all__ = ["CouplingConfig", "Master", "Jacobi", "GaussSeidel", "Iterative", "ParallelIterative", "StepStats", "make",
+           "port_size",
            "extrapolation_coeffs", "interpolation_coeffs", "CouplingError", "ConvergenceWarning"]

@@ -1,0 +1,332 @@
+"""The direct data plane: each participant process runs its own copy of the master algorithm.
+
+In that copy, the process's own model is a :class:`Local` participant (stepping it publishes its
+outputs to the peers at once) and every other participant is a :class:`Peer` (its "step" waits
+for that peer's published outputs). The algorithms decide only from the outputs they are given,
+in a fixed order of operations (cosim.algorithms), so every copy takes the same decisions:
+extrapolation, the convergence test, relaxation, Aitken, IQN-ILS. Outputs therefore go from
+participant to participant, one hop, and the master is left the control plane: it grants windows
+of steps, checks every step from the records the participants send it in blocks (the same
+algorithm once more, fed from the records), writes the time series, records and handles faults.
+
+A copy that ever sees a peer's attempt it did not expect (another step or iteration) stops the
+run: the copies would have disagreed, which the design rules out, so it is reported, not mended.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from cosim import algorithms, codec
+from cosim.participant import Participant, Port
+from cosim.records import RESTORE, SAVE, RecordBuffer
+from cosim.scenario import Scenario
+from cosim.transport import Bus, Receiver
+from schemas.messages import Grant, Output, Start
+
+FLUSH_AGE_S = 0.05  # a block of records goes to the master at least this often, so it sees progress
+
+
+class PeerLostError(RuntimeError):
+    """A peer this participant needs stopped answering or left the run."""
+
+    def __init__(self, peer: str, message: str) -> None:
+        super().__init__(message)
+        self.peer = peer
+
+
+class Ended(RuntimeError):  # noqa: N818 (a control-flow signal, not a failure)
+    """The master stopped the run or left it while this participant was stepping."""
+
+
+class Control:
+    """What the process's callbacks tell the stepping loop (set from Zenoh's threads)."""
+
+    def __init__(self) -> None:
+        self.ended = False
+        self.lost: set[str] = set()  # instances of peers whose liveliness token left
+
+
+class _Attempts:
+    """Step and iteration of the current attempt, from the calls the algorithm makes."""
+
+    def __init__(self) -> None:
+        self.macro = 0
+        self.iteration = 0
+        self.restore = False
+        self.save = False
+
+    def begin(self, step: int, n_micro: int) -> None:
+        if self.restore:
+            self.iteration += 1
+        else:
+            self.iteration = 0
+            self.macro = step // n_micro
+
+
+class Local(Participant):
+    """This process's model inside its copy of the algorithm."""
+
+    def __init__(self, model: Participant, y0: np.ndarray, send: Callable[[bytes], None], run: str, instance: str,
+                 buffer: RecordBuffer, stats: dict[str, Any]) -> None:
+        self.model = model
+        self.name, self.inputs, self.outputs = model.name, model.inputs, model.outputs
+        self.columns, self.micro_step = model.columns, model.micro_step
+        self.y0 = y0
+        self.send = send
+        self.run, self.instance = run, instance
+        self.buffer = buffer
+        self.stats = stats
+        self.at = _Attempts()
+        self.y = y0
+        self.seq = 0
+        self._encode = msgspec.json.Encoder().encode
+        self._n_in = buffer.sizes[0]
+
+    def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
+        return self.y0
+
+    def save(self) -> None:
+        self.model.save()
+        self.at.save = True
+
+    def restore(self) -> None:
+        self.model.restore()
+        self.at.restore = True
+        self.stats["restores"] += 1
+
+    def begin_step(self, step: int, n_micro: int, coeffs: np.ndarray) -> None:
+        at = self.at
+        at.begin(step, n_micro)
+        t0 = time.perf_counter()
+        y = self.model.step(step, n_micro, coeffs)
+        dt = time.perf_counter() - t0
+        # the peers wait for this: send before anything else
+        self.send(self._encode(Output(run=self.run, name=self.name, instance=self.instance, step=at.macro,
+                                      iteration=at.iteration, outputs=y.tolist())))
+        self.y = y
+        self.seq += 1
+        rec = self.buffer.append()
+        rec["seq"] = self.seq
+        rec["step"] = at.macro
+        rec["iteration"] = at.iteration
+        rec["flags"] = (SAVE if at.save else 0) | (RESTORE if at.restore else 0)
+        rec["micro_index"] = step
+        rec["n_micro"] = n_micro
+        rows = coeffs.shape[0]
+        rec["input_rows"] = rows
+        inputs = rec["inputs"]
+        inputs[:rows] = coeffs
+        inputs[rows:] = 0.0
+        rec["t"] = (step + n_micro) * self.micro_step
+        rec["work"] = self.model.interface_work()
+        rec["compute_s"] = dt
+        rec["outputs"] = y
+        self.model.observe(rec["observe"])
+        at.save = at.restore = False
+        self.stats["commands"] += 1
+        self.stats["compute_s"] += dt
+        if at.iteration == 0:
+            self.stats["steps"] += 1
+
+    def end_step(self) -> np.ndarray:
+        return self.y
+
+    def interface_work(self) -> float:
+        return self.model.interface_work()
+
+
+class Outputs:
+    """The peers' ``output`` messages of the run, from one subscriber declared before the
+    handshake, sorted by sender: each peer's attempts arrive in order on their own route."""
+
+    def __init__(self, receiver: Receiver, run: str, reject: Callable[[str], None]) -> None:
+        self.receiver = receiver
+        self.run = run
+        self.reject = reject
+        self.waiting: dict[str, deque[Output]] = {}  # peer name -> arrived for later
+        self.instances: dict[str, str] = {}
+        self._decode = msgspec.json.Decoder(Output).decode
+
+    def expect(self, name: str, instance: str) -> None:
+        self.instances[name] = instance
+        self.waiting[name] = deque()
+
+    def next(self, name: str, deadline: float, interrupted: Callable[[], bool]) -> Output | None:
+        queued = self.waiting[name]
+        if queued:
+            return queued.popleft()
+        while True:
+            payload = self.receiver.wait(deadline, interrupted)
+            if payload is None:
+                return None
+            try:
+                msg = self._decode(payload)
+            except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+                self.reject(f"output: {exc}")
+                continue
+            if msg.run != self.run or self.instances.get(msg.name) != msg.instance:
+                self.reject(f"output: from {msg.name}/{msg.instance} of run {msg.run!r}, not a peer of this run")
+                continue
+            if msg.name == name:
+                return msg
+            other = self.waiting[msg.name]
+            if len(other) >= 64:  # a peer is never more than one attempt ahead
+                self.reject(f"output: {msg.name} too far ahead")
+                continue
+            other.append(msg)
+
+
+class Peer(Participant):
+    """Another participant inside this process's copy of the algorithm: its outputs arrive."""
+
+    def __init__(self, name: str, instance: str, inputs: tuple[Port, ...], outputs: tuple[Port, ...],
+                 y0: np.ndarray, micro_step: float, arrivals: Outputs, timeout_s: float, control: Control,
+                 reject: Callable[[str], None]) -> None:
+        self.name, self.instance, self.inputs, self.outputs = name, instance, inputs, outputs
+        self.micro_step = micro_step
+        self.y0 = y0
+        self.arrivals = arrivals
+        self.timeout = timeout_s
+        self.control = control
+        self.reject = reject
+        self.at = _Attempts()
+        self.size = len(y0)
+        arrivals.expect(name, instance)
+
+    def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
+        return self.y0
+
+    def save(self) -> None:
+        pass
+
+    def restore(self) -> None:
+        self.at.restore = True
+
+    def begin_step(self, step: int, n_micro: int, coeffs: np.ndarray) -> None:
+        self.at.begin(step, n_micro)
+
+    def _interrupted(self) -> bool:
+        return self.control.ended or self.instance in self.control.lost
+
+    def end_step(self) -> np.ndarray:
+        at = self.at
+        at.restore = False
+        want = (at.macro, at.iteration)
+        deadline = time.monotonic() + self.timeout
+        while True:
+            msg = self.arrivals.next(self.name, deadline, self._interrupted)
+            if msg is None:
+                if self.control.ended:
+                    raise Ended()
+                what = f"step {want[0]} iteration {want[1]}"
+                if self.instance in self.control.lost:
+                    raise PeerLostError(self.name, f"{self.name} left the run (its liveliness token left) during {what}")
+                raise PeerLostError(self.name, f"{self.name} sent no output for {what} within {self.timeout:g} s")
+            got = (msg.step, msg.iteration)
+            if got == want:
+                if len(msg.outputs) != self.size:
+                    raise algorithms.CouplingError(f"{self.name} sent {len(msg.outputs)} outputs, its ports say "
+                                                   f"{self.size}")
+                return np.asarray(msg.outputs, dtype=np.float64)
+            if got < want:
+                self.reject(f"output: {self.name}'s step {got[0]} iteration {got[1]} already taken")
+                continue
+            raise algorithms.CouplingError(
+                f"{self.name} sent step {got[0]} iteration {got[1]} while this participant's copy of the algorithm "
+                f"expected step {want[0]} iteration {want[1]}: the copies disagree")
+
+
+def _ports(ports: list[Any]) -> tuple[Port, ...]:
+    return tuple(Port(p.name, p.unit, p.size) for p in ports)
+
+
+class Stepper:
+    """The stepping loop of one participant process, from ``start`` to its last macro step."""
+
+    def __init__(self, model: Participant, sc: Scenario, start: Start, bus: Bus, instance: str,
+                 stats: dict[str, Any], control: Control, reject: Callable[[str], None],
+                 log: logging.Logger, outputs: Receiver, grants: Receiver) -> None:
+        """``outputs``, ``grants``: receivers of ``cosim/<run>/*/output`` and the master's grants,
+        declared before the handshake."""
+        self.sc = sc
+        self.bus = bus
+        self.control = control
+        self.log = log
+        self.total = sc.n_macro
+        self.granted = start.grant
+        self.grants = grants
+        arrivals = Outputs(outputs, bus.run, reject)
+        self.results = bus.sender(model.name, "results")
+        self.buffer = RecordBuffer(bus.run, model.name, instance, sum(p.size for p in model.inputs),
+                                   sum(p.size for p in model.outputs), len(model.columns), max(1, start.batch))
+        self.oldest = 0.0
+        members: list[Participant] = []
+        for info in start.participants:
+            y0 = np.asarray(info.y0, dtype=np.float64)
+            if info.name == model.name:
+                members.append(Local(model, y0, bus.sender(model.name, "output"), bus.run, instance, self.buffer,
+                                     stats))
+            else:
+                members.append(Peer(info.name, info.instance, _ports(info.inputs), _ports(info.outputs), y0,
+                                    model.micro_step, arrivals, start.step_timeout_s, control, reject))
+                bus.watch_liveliness(bus.key(info.name, f"alive/{info.instance}"),
+                                     lambda key, alive: None if alive else control.lost.add(key.rsplit("/", 1)[-1]))
+        by_name = {p.name: p for p in members}
+        self.algorithm = algorithms.make(by_name["robot"], by_name["workpiece"],
+                                         algorithms.CouplingConfig.from_scenario(sc))
+
+    def flush(self) -> None:
+        if len(self.buffer):
+            self.results(codec.encode(self.buffer.take()))
+
+    def _wait_grant(self, step: int) -> None:
+        self.flush()
+        while step >= self.granted:
+            payload = self.grants.wait(time.monotonic() + 3600.0, lambda: self.control.ended)
+            if self.control.ended:
+                raise Ended()
+            if payload is None:
+                continue
+            try:
+                grant: Grant = codec.decode("grant", payload, self.bus.run)
+            except codec.DecodeError as exc:
+                self.log.warning("rejected: %s", exc)
+                continue
+            self.granted = max(self.granted, min(grant.upto, self.total))
+
+    def run(self) -> None:
+        """Step to the end of the run; raises :class:`PeerLostError`, :class:`Ended` or
+        :class:`~cosim.algorithms.CouplingError`, with every record taken so far sent."""
+        import warnings
+
+        alg = self.algorithm
+        control = self.control
+        buffer = self.buffer
+        clock = time.monotonic
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", algorithms.ConvergenceWarning)  # the master counts them
+                alg.initialize()
+                for n in range(self.total):
+                    if n >= self.granted:
+                        self._wait_grant(n)
+                    if control.ended:
+                        raise Ended()
+                    if not len(buffer):
+                        self.oldest = clock()
+                    alg.advance()
+                    if buffer.full() or clock() - self.oldest > FLUSH_AGE_S:
+                        self.flush()
+        finally:
+            self.flush()
+
+
+__all__ = ["Stepper", "Local", "Peer", "Control", "PeerLostError", "Ended", "FLUSH_AGE_S"]

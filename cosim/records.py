@@ -1,0 +1,100 @@
+"""Step records: what a participant did in one attempt at a macro step, packed in blocks.
+
+One record per attempt (iterations included): the inputs it used (the polynomial coefficients),
+its outputs, observed columns, interface work and compute time. A participant sends them to the
+master in ``results`` messages of up to ``batch`` records (the master verifies them and builds
+the time series from them; its recorder writes them unchanged to MCAP), and ``cosim mono``
+records its micro steps in the same blocks, without inputs. The layout is fixed by the sizes in
+the message (``schemas.messages.RECORD_LAYOUT`` says it in words for readers of the file alone);
+packing is a ``tobytes`` of a structured array, so a block costs one copy, not one float at a time.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from typing import Any
+
+import numpy as np
+
+from schemas.messages import Results
+
+MAX_INPUT_ROWS = 3  # extrapolation order 2 is the highest polynomial the master builds
+SAVE, RESTORE = 1, 2
+
+
+@cache
+def record_dtype(n_inputs: int, n_outputs: int, n_observe: int) -> np.dtype:
+    return np.dtype([
+        ("seq", "<i8"), ("step", "<i8"), ("iteration", "<i4"), ("flags", "<i4"), ("micro_index", "<i8"),
+        ("n_micro", "<i4"), ("input_rows", "<i4"), ("t", "<f8"), ("work", "<f8"), ("compute_s", "<f8"),
+        ("inputs", "<f8", (MAX_INPUT_ROWS, n_inputs)), ("outputs", "<f8", (n_outputs,)),
+        ("observe", "<f8", (n_observe,)),
+    ])
+
+
+class RecordBuffer:
+    """Records of one participant, appended one at a time and taken as ``results`` messages."""
+
+    def __init__(self, run: str, name: str, instance: str, n_inputs: int, n_outputs: int, n_observe: int,
+                 batch: int) -> None:
+        self.run, self.name, self.instance = run, name, instance
+        self.sizes = (n_inputs, n_outputs, n_observe)
+        self.batch = batch
+        self.rows = np.zeros(batch + 16, record_dtype(n_inputs, n_outputs, n_observe))
+        self.n = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def full(self) -> bool:
+        return self.n >= self.batch
+
+    def append(self) -> Any:
+        """The next record (a structured-array row to fill in place). The buffer is taken when
+        ``full`` between macro steps, so one step's iterations may go past ``batch``: it grows."""
+        if self.n == len(self.rows):
+            self.rows = np.concatenate([self.rows, np.zeros_like(self.rows)])
+        row = self.rows[self.n]
+        self.n += 1
+        return row
+
+    def take(self) -> Results:
+        n_in, n_out, n_obs = self.sizes
+        msg = Results(run=self.run, name=self.name, instance=self.instance, n_inputs=n_in, n_outputs=n_out,
+                      n_observe=n_obs, count=self.n, data=self.rows[:self.n].tobytes())
+        self.n = 0
+        return msg
+
+
+def pack(run: str, name: str, instance: str, rows: np.ndarray) -> Results:
+    """A ``results`` message holding ``rows`` (a structured array of :func:`record_dtype`)."""
+    n_in = rows.dtype["inputs"].shape[1]
+    return Results(run=run, name=name, instance=instance, n_inputs=n_in, n_outputs=rows.dtype["outputs"].shape[0],
+                   n_observe=rows.dtype["observe"].shape[0], count=len(rows), data=rows.tobytes())
+
+
+class RecordError(ValueError):
+    pass
+
+
+def unpack(msg: Results) -> np.ndarray:
+    """The records of a ``results`` message (read-only view of its bytes); refuses a block whose
+    size does not match its declared layout."""
+    for field in ("n_inputs", "n_outputs", "n_observe", "count"):
+        value = getattr(msg, field)
+        if not 0 <= value <= 1_000_000:
+            raise RecordError(f"results from {msg.name}: {field} = {value}, expected 0 .. 1000000")
+    dtype = record_dtype(msg.n_inputs, msg.n_outputs, msg.n_observe)
+    if len(msg.data) != msg.count * dtype.itemsize:
+        raise RecordError(f"results from {msg.name}: {len(msg.data)} bytes for {msg.count} records of "
+                          f"{dtype.itemsize} bytes")
+    return np.frombuffer(msg.data, dtype)
+
+
+def coefficients(record: Any) -> np.ndarray:
+    """The input polynomial a record says was used (rows past ``input_rows`` dropped)."""
+    return np.asarray(record["inputs"][:int(record["input_rows"])])
+
+
+__all__ = ["record_dtype", "RecordBuffer", "pack", "unpack", "coefficients", "RecordError", "SAVE", "RESTORE",
+           "MAX_INPUT_ROWS"]
