@@ -88,7 +88,7 @@ class Local(Participant):
         self.y = y0
         self.seq = 0
         self._encode = msgspec.json.Encoder().encode
-        self._n_in = buffer.sizes[0]
+        self._obs = np.zeros(len(model.columns))
 
     def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
         return self.y0
@@ -113,23 +113,11 @@ class Local(Participant):
                                       iteration=at.iteration, outputs=y.tolist())))
         self.y = y
         self.seq += 1
-        rec = self.buffer.append()
-        rec["seq"] = self.seq
-        rec["step"] = at.macro
-        rec["iteration"] = at.iteration
-        rec["flags"] = (SAVE if at.save else 0) | (RESTORE if at.restore else 0)
-        rec["micro_index"] = step
-        rec["n_micro"] = n_micro
-        rows = coeffs.shape[0]
-        rec["input_rows"] = rows
-        inputs = rec["inputs"]
-        inputs[:rows] = coeffs
-        inputs[rows:] = 0.0
-        rec["t"] = (step + n_micro) * self.micro_step
-        rec["work"] = self.model.interface_work()
-        rec["compute_s"] = dt
-        rec["outputs"] = y
-        self.model.observe(rec["observe"])
+        model = self.model
+        model.observe(self._obs)
+        self.buffer.add(self.seq, at.macro, at.iteration, (SAVE if at.save else 0) | (RESTORE if at.restore else 0),
+                        step, n_micro, (step + n_micro) * self.micro_step, model.interface_work(), dt, coeffs, y,
+                        self._obs)
         at.save = at.restore = False
         self.stats["commands"] += 1
         self.stats["compute_s"] += dt

@@ -213,6 +213,7 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             except codec.DecodeError as exc:
                 reject(str(exc))
                 continue
+            stats["cpu_s"] = time.process_time()
             bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
             # give the bye time to leave before the session (and the token) closes
             time.sleep(0.2)

@@ -11,6 +11,7 @@ packing is a ``tobytes`` of a structured array, so a block costs one copy, not o
 
 from __future__ import annotations
 
+import struct
 from functools import cache
 from typing import Any
 
@@ -20,6 +21,7 @@ from schemas.messages import Results
 
 MAX_INPUT_ROWS = 3  # extrapolation order 2 is the highest polynomial the master builds
 SAVE, RESTORE = 1, 2
+_HEAD = struct.Struct("<qqiiqiiddd")  # the scalar fields of record_dtype, in order
 
 
 @cache
@@ -40,11 +42,39 @@ class RecordBuffer:
         self.run, self.name, self.instance = run, name, instance
         self.sizes = (n_inputs, n_outputs, n_observe)
         self.batch = batch
-        self.rows = np.zeros(batch + 16, record_dtype(n_inputs, n_outputs, n_observe))
+        dtype = record_dtype(n_inputs, n_outputs, n_observe)
+        self.rows = np.zeros(batch + 16, dtype)
+        self._bytes = memoryview(self.rows.view(np.uint8).reshape(-1))
+        self._size = dtype.itemsize
+        self._in_bytes = MAX_INPUT_ROWS * n_inputs * 8
+        self._out_bytes, self._obs_bytes = n_outputs * 8, n_observe * 8
+        self._zeros = bytes(self._in_bytes)
         self.n = 0
 
     def __len__(self) -> int:
         return self.n
+
+    def add(self, seq: int, step: int, iteration: int, flags: int, micro_index: int, n_micro: int, t: float,
+            work: float, compute_s: float, coeffs: np.ndarray, outputs: np.ndarray, observe: np.ndarray) -> None:
+        """Append one record from its values: the participants' hot path, a third of the cost
+        of filling a structured row field by field (one ``pack_into`` for the scalars)."""
+        if self.n == len(self.rows):
+            self._grow()
+        off = self.n * self._size
+        rows = coeffs.shape[0]
+        _HEAD.pack_into(self._bytes, off, seq, step, iteration, flags, micro_index, n_micro, rows, t, work, compute_s)
+        o = off + _HEAD.size
+        self._bytes[o:o + coeffs.nbytes] = coeffs.tobytes()
+        self._bytes[o + coeffs.nbytes:o + self._in_bytes] = self._zeros[:self._in_bytes - coeffs.nbytes]
+        o += self._in_bytes
+        self._bytes[o:o + self._out_bytes] = outputs.tobytes()
+        o += self._out_bytes
+        self._bytes[o:o + self._obs_bytes] = observe.tobytes()
+        self.n += 1
+
+    def _grow(self) -> None:
+        self.rows = np.concatenate([self.rows, np.zeros_like(self.rows)])
+        self._bytes = memoryview(self.rows.view(np.uint8).reshape(-1))
 
     def full(self) -> bool:
         return self.n >= self.batch
@@ -53,7 +83,7 @@ class RecordBuffer:
         """The next record (a structured-array row to fill in place). The buffer is taken when
         ``full`` between macro steps, so one step's iterations may go past ``batch``: it grows."""
         if self.n == len(self.rows):
-            self.rows = np.concatenate([self.rows, np.zeros_like(self.rows)])
+            self._grow()
         row = self.rows[self.n]
         self.n += 1
         return row

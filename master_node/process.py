@@ -273,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - start
     summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
     summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3), rejected=inbox.rejected,
+                   master_cpu_s=round(time.process_time(), 3),
                    participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
                                  for n, p in proxies.items()})
     write_json(out / "summary.json", summary)

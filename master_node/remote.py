@@ -129,7 +129,7 @@ class Inbox:
                     member.bye = bye.stats
         return {name: None if m.bye is None else {"steps": m.bye.steps, "commands": m.bye.commands,
                                                    "restores": m.bye.restores, "rejected": m.bye.rejected,
-                                                   "compute_s": m.bye.compute_s}
+                                                   "compute_s": m.bye.compute_s, "cpu_s": m.bye.cpu_s}
                 for name, m in self.members.items()}
 
 

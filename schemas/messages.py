@@ -130,7 +130,8 @@ class Stats(msgspec.Struct, forbid_unknown_fields=True):
     commands: int
     restores: int
     rejected: int
-    compute_s: float
+    compute_s: float  # in the model's step
+    cpu_s: float = 0.0  # the whole process, every thread (Zenoh's included)
 
 
 class Bye(Message, tag="bye"):

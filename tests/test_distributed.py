@@ -286,3 +286,55 @@ def test_ctrl_c_on_launch_stops_all_three_processes(tmp_path: Path) -> None:
         launch.wait(timeout=10)
         if launch.stdout:
             launch.stdout.close()
+
+
+ROGUE = """
+import sys, time
+import msgspec
+from cosim import codec
+from cosim.transport import Bus, config
+from schemas.messages import Output
+run, endpoint, instance, seconds = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+bus = Bus(run, config("peer", [], [endpoint]))
+seen = bus.receiver(bus.key("robot", "output"))
+send = bus.sender("robot", "output")
+forged = 0
+end = time.monotonic() + seconds
+try:
+    while time.monotonic() < end:
+        payload = seen.wait(min(end, time.monotonic() + 0.5))
+        if payload is None:
+            continue
+        real = msgspec.json.decode(payload, type=Output)
+        # the robot's next step, ahead of the robot, with its instance id
+        send(codec.encode(Output(run=run, name="robot", instance=instance, step=real.step + 1, iteration=0,
+                                 outputs=[x * 1.001 for x in real.outputs])))
+        forged += 1
+finally:
+    bus.close()
+print("forged", forged)
+"""
+
+
+def test_a_forged_output_cannot_change_a_result_unnoticed(procs: Procs, tmp_path: Path) -> None:
+    """A process on the run's network that knows the robot's instance id publishes, for each robot
+    output it sees, a slightly wrong output for the robot's next step ahead of the robot. The
+    workpiece takes some of them; the master's check of the workpiece's records (inputs built from
+    the robot's recorded outputs) refuses the first such step: the run fails naming it, and every
+    row written before is a checked one."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.45")
+    ps = start_run(procs, "forge", out, *sets, endpoint=endpoint)
+    wait_for(lambda: _stepping(out), 120, "the run to step")
+    rogue = procs.start("rogue", "-c", ROGUE, "forge", endpoint, _instance(procs, "master-forge", "robot"), "5")
+    codes = wait_all(ps, 60)
+    rogue.wait(timeout=20)
+    assert codes["master"] == 1, procs.log("master-forge")[-1500:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "error"
+    assert "workpiece stepped step" in summary["reason"] and "differ" in summary["reason"], summary["reason"]
+    # what was written agrees with the in-process run, row for row
+    ts = np.load(out / "timeseries.npy")
+    ref = in_process(tmp_path, *sets)[0][: len(ts)]
+    assert len(ts) > 4096 and all(np.array_equal(ts[n], ref[n]) for n in ts.dtype.names or ())
