@@ -67,7 +67,8 @@ def profile(scheme: str, h: float, seconds: float) -> dict:
             while not (out / "iterations.npy").exists() and time.monotonic() < deadline:
                 time.sleep(0.1)
             time.sleep(1.0)
-            spies = {name: subprocess.Popen(["py-spy", "record", "-p", str(pid), "-d", str(max(1, round(seconds))), "-r", "1000",
+            secs = str(max(1, round(seconds)))  # py-spy takes whole seconds
+            spies = {name: subprocess.Popen(["py-spy", "record", "-p", str(pid), "-d", secs, "-r", "1000",
                                              "-f", "raw", "-o", f"{tmp}/{name}.txt"],
                                             stdout=subprocess.DEVNULL, stderr=open(f"{tmp}/{name}.err", "w"))  # noqa: SIM115
                      for name, pid in pids.items()}
