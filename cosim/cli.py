@@ -268,14 +268,22 @@ def cmd_launch(args: argparse.Namespace) -> int:
         ([] if args.no_record else ["--record", str(out / "run.mcap")]) + \
         (["--rerun", *args.rerun] if args.rerun else []) + (["--reference", args.reference] if args.reference else [])
     procs: dict[str, subprocess.Popen[bytes]] = {}
+    # the data plane: each participant listens on a port of its own and connects to the master
+    # and to every participant before it, so that no link depends on Zenoh's gossip; which lets
+    # the three use the low-latency transport (cosim.transport.config)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("COSIM_LOWLATENCY", "1")
     print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
     try:
         procs["master"] = subprocess.Popen(master_cmd, env=env)
+        wired = [endpoint]
         for role in ("robot", "workpiece"):
+            own = f"tcp/127.0.0.1:{free_port()}"
             with open(logs / f"{role}.log", "wb") as log_file:
-                procs[role] = subprocess.Popen([sys.executable, "-m", f"{role}_node", "--run", run, "--connect",
-                                                endpoint], env=env, stdout=log_file, stderr=subprocess.STDOUT)
+                procs[role] = subprocess.Popen([sys.executable, "-m", f"{role}_node", "--run", run, "--listen", own,
+                                                *(x for ep in wired for x in ("--connect", ep))],
+                                               env=env, stdout=log_file, stderr=subprocess.STDOUT)
+            wired.append(own)
         code = procs["master"].wait()
     except KeyboardInterrupt:
         print("launch: interrupted, stopping the run", file=sys.stderr)

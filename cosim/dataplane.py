@@ -31,7 +31,13 @@ from cosim.scenario import Scenario
 from cosim.transport import Bus, Receiver
 from schemas.messages import Grant, Output, Start
 
-FLUSH_AGE_S = 0.05  # a block of records goes to the master at least this often, so it sees progress
+FLUSH_AGE_S = 0.05  # a block of records goes to the master at least this often: it sees progress
+HELLO = -1  # the step index of the data plane's start barrier
+
+
+def barrier_timeout(step_timeout_s: float) -> float:
+    """How long the participants may take to meet on the data plane before step 0."""
+    return max(5.0, 10 * step_timeout_s)
 
 
 class PeerLostError(RuntimeError):
@@ -141,6 +147,7 @@ class Outputs:
         self.reject = reject
         self.waiting: dict[str, deque[Output]] = {}  # peer name -> arrived for later
         self.instances: dict[str, str] = {}
+        self.hellos: dict[str, int] = {}  # peer -> highest hello flag heard (see Stepper.barrier)
         self._decode = msgspec.json.Decoder(Output).decode
 
     def expect(self, name: str, instance: str) -> None:
@@ -148,7 +155,7 @@ class Outputs:
         self.waiting[name] = deque()
 
     def next(self, name: str, deadline: float, interrupted: Callable[[], bool]) -> Output | None:
-        queued = self.waiting[name]
+        queued = self.waiting.get(name)  # name "": only a hello is wanted
         if queued:
             return queued.popleft()
         while True:
@@ -162,6 +169,11 @@ class Outputs:
                 continue
             if msg.run != self.run or self.instances.get(msg.name) != msg.instance:
                 self.reject(f"output: from {msg.name}/{msg.instance} of run {msg.run!r}, not a peer of this run")
+                continue
+            if msg.step == HELLO:
+                self.hellos[msg.name] = max(self.hellos.get(msg.name, 0), msg.iteration)
+                if name == "":
+                    return msg
                 continue
             if msg.name == name:
                 return msg
@@ -261,15 +273,50 @@ class Stepper:
             y0 = np.asarray(info.y0, dtype=np.float64)
             if info.name == model.name:
                 members.append(Local(model, y0, bus.sender(model.name, "output"), bus.run, instance, self.buffer,
-                                     stats))
+                                     stats))  # the same publisher as the hellos (one order)
             else:
                 members.append(Peer(info.name, info.instance, _ports(info.inputs), _ports(info.outputs), y0,
                                     model.micro_step, arrivals, start.step_timeout_s, control, reject))
                 bus.watch_liveliness(bus.key(info.name, f"alive/{info.instance}"),
                                      lambda key, alive: None if alive else control.lost.add(key.rsplit("/", 1)[-1]))
+        self.arrivals = arrivals
+        send_output = bus.sender(model.name, "output")
+        encode = msgspec.json.Encoder().encode
+        self.send_hello = lambda flag: send_output(encode(Output(run=bus.run, name=model.name, instance=instance,
+                                                                 step=HELLO, iteration=flag, outputs=[])))
+        self.barrier_timeout = barrier_timeout(start.step_timeout_s)
         by_name = {p.name: p for p in members}
         self.algorithm = algorithms.make(by_name["robot"], by_name["workpiece"],
                                          algorithms.CouplingConfig.from_scenario(sc))
+
+    def barrier(self, timeout_s: float) -> None:
+        """Before step 0: every peer must receive this participant's outputs, and the other way
+        round. A put reaches only the subscribers its session knows of, and two participants'
+        sessions meet through the master's after the handshake began, so nothing says the link
+        is up at ``start``. Hellos (step -1) every 20 ms, flag 1 once every peer was heard; done
+        once every peer's flag 1 arrived (its hello reached us, ours reached it)."""
+        arrivals, send = self.arrivals, self.send_hello
+        peers = set(arrivals.instances)
+        deadline = time.monotonic() + timeout_s
+        next_hello = 0.0
+        while True:
+            heard_all = peers <= set(arrivals.hellos)
+            now = time.monotonic()
+            if all(arrivals.hellos.get(p, 0) >= 1 for p in peers):
+                send(1)  # the peers that heard us only with flag 0 wait for this one
+                return
+            if now >= next_hello:
+                send(1 if heard_all else 0)
+                next_hello = now + 0.02
+            if now > deadline:
+                missing = sorted(p for p in peers if arrivals.hellos.get(p, 0) < 1)
+                raise PeerLostError(missing[0], f"no data-plane link with {', '.join(missing)} within {timeout_s:g} s "
+                                                f"({self.bus.connected_peers()} Zenoh peers connected; Zenoh's "
+                                                f"gossip did not connect them: give one --listen EP, the other "
+                                                f"--connect EP)")
+            arrivals.next("", min(next_hello, deadline), lambda: self.control.ended)
+            if self.control.ended:
+                raise Ended()
 
     def flush(self) -> None:
         if len(self.buffer):
@@ -302,6 +349,10 @@ class Stepper:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", algorithms.ConvergenceWarning)  # the master counts them
+                t0 = time.monotonic()
+                self.barrier(self.barrier_timeout)
+                self.log.info("data plane up with %s in %.0f ms", ", ".join(self.arrivals.instances),
+                              1e3 * (time.monotonic() - t0))
                 alg.initialize()
                 for n in range(self.total):
                     if n >= self.granted:

@@ -10,6 +10,8 @@ without seeing each other::
 Defaults keep every process on loopback: peer mode, multicast scouting off, the master listening
 on ``tcp/127.0.0.1:7447`` and the participants connecting to it. ``--listen``/``--connect`` (or
 ``COSIM_LISTEN``/``COSIM_CONNECT``, comma-separated) point them elsewhere, e.g. at a router.
+``COSIM_LOWLATENCY=1`` selects Zenoh's low-latency transport (:func:`config`; `cosim launch` sets it
+and wires its participants to each other explicitly).
 For real networks (docs/deployment.md) :func:`process_config` also reads ``COSIM_MODE`` (peer or
 client), ``COSIM_LEASE_S`` (how soon a silent link counts as dead; default 3 s) and TLS
 certificates (``COSIM_TLS_CA``, ``COSIM_TLS_CERT``, ``COSIM_TLS_KEY``, ``COSIM_TLS_MTLS``); a bad
@@ -88,6 +90,13 @@ def check_endpoint(endpoint: str, where: str) -> str:
     return endpoint
 
 
+def lowlatency() -> bool:
+    value = os.environ.get("COSIM_LOWLATENCY", "").strip().lower()
+    if value not in ("", "0", "1", "false", "true", "no", "yes"):
+        raise ConfigError(f"COSIM_LOWLATENCY = {value!r}: expected 1 or 0 (true/false, yes/no)")
+    return value in ("1", "true", "yes")
+
+
 def _env_file(name: str) -> str | None:
     value = os.environ.get(name, "").strip()
     if value and not os.path.isfile(value):
@@ -163,12 +172,22 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     # every put carries its publisher's clock: recorders use it as the publish time
     conf.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
     conf.insert_json5("transport/link/tx/lease", str(int(DEFAULT_LEASE_S * 1000)))
+    if lowlatency():
+        # Zenoh's low-latency transport writes each message straight to the link instead of
+        # through the batching pipeline: a loopback round trip 50-93 us instead of 78-124 and a
+        # third to a half of the CPU per message (two processes, measured here). It has no QoS
+        # priorities (we use none) and no fragmentation (our messages stay under 64 KiB; a block
+        # of 64 records is ~30 kB). But peers that meet by gossip while it is on fail to connect
+        # to each other in about a third of the starts (measured: 3 of 11, 0 of 10 without), so
+        # it is for processes wired explicitly, as `cosim launch` does: off by default.
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf
 
 
-SPIN_S = 0.002  # how long a wait on the critical path spins before it sleeps
+SPIN_S = float(os.environ.get("COSIM_SPIN_S", "0.002"))  # how long a wait on the critical path spins before it sleeps
 
 
 class Receiver:

@@ -24,6 +24,7 @@ import numpy as np
 
 from cosim import codec, records
 from cosim.algorithms import CouplingError
+from cosim.dataplane import barrier_timeout
 from cosim.participant import Participant, Port
 from cosim.transport import Bus
 from schemas.messages import Announce, Init
@@ -208,7 +209,9 @@ class Checked(Participant):
         self._save = self._restore = False
         if not self.pending:
             what = f"step {macro} (t = {step * self.micro_step:.6g} s, iteration {iteration})"
-            self.inbox.wait(self, "results", time.monotonic() + self.timeout + DEADLINE_SLACK_S, what)
+            # before step 0 the participants meet on the data plane first (Stepper.barrier)
+            wait = self.timeout + DEADLINE_SLACK_S + (barrier_timeout(self.timeout) if step == 0 else 0.0)
+            self.inbox.wait(self, "results", time.monotonic() + wait, what)
         block, i = self.pending.popleft()
         steps, iterations, flag_col, micro, nmic, rows, inputs, outputs, observe, work, compute = block
         if (steps[i], iterations[i], flag_col[i], micro[i], nmic[i]) != (macro, iteration, flags, step, n_micro):
