@@ -31,7 +31,6 @@ from bench_transport import codec_cost, distributed, zenoh_rtt  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
 SHORT = ROOT / "scenarios" / "short.toml"
-SCHEMES = ("jacobi", "gauss-seidel", "iterative")
 PAPER_COSIM_S, PAPER_MONO_S = 26.26, 13.48  # Dantinne et al., 5 s at h = 1e-4 s, Intel i9-9900
 
 
@@ -74,11 +73,57 @@ def overheads(repeats: int, duration: float) -> list[dict[str, float]]:
     return rows
 
 
+HOPS = {"jacobi": 1, "gauss-seidel": 2, "iterative": 2, "parallel-iterative": 1}  # per iteration (docs/protocol.md)
+FLOOR = {1: "direct-1hop", 2: "direct-2hop"}
+
+
+def whole_command(sets: list[str], scenario: Path = PAPER) -> dict[str, float]:
+    """The README's main job, timed as a user sees it: ``cosim launch`` from start to exit
+    (recording on, the default), plus the master's stepping time."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        args = [x for kv in sets for x in ("--set", kv)]
+        child = run_child([sys.executable, "-m", "cosim.cli", "launch", str(scenario), "--out", str(out), "--quiet",
+                           *args], dict(os.environ))
+        s = json.loads((out / "summary.json").read_text())
+    return {"sets": sets, "process_s": child.wall_s, "stepping_s": s["wall_time_s"], "status": s["status"],
+            "macro_steps": s["rows"] - 1, "mean_iterations": s["mean_iterations"]}
+
+
+def schemes_vs_floor(reps: int, duration: float, n_floor: int) -> dict:
+    """Each scheme's distributed macro step (paper scenario, h = 1e-4 s, recording on) beside the
+    bare Zenoh patterns with the same hops per iteration, interleaved in the same run."""
+    from bench_floor import measure as floor_measure
+
+    per: dict[str, list[dict]] = {s: [] for s in HOPS}
+    floors: list[dict] = []
+    for _ in range(reps):
+        floors.append(floor_measure(patterns=("direct-1hop", "direct-2hop"), n=n_floor, reps=1,
+                                    receive=("spin-yield",)))
+        for scheme in HOPS:
+            per[scheme].append(distributed(scheme, 1e-4, duration, record=True, scenario=PAPER))
+            print(f"scheme {scheme}: {per[scheme][-1]['per_step_us']:.0f} us/step", file=sys.stderr, flush=True)
+    floor_us = {hops: statistics.median(r["median_us"] for f in floors for r in f["rows"] if r["pattern"] == pat)
+                for hops, pat in FLOOR.items()}
+    rows = []
+    for scheme, runs in per.items():
+        step = statistics.median(r["per_step_us"] for r in runs)
+        its = runs[0]["mean_iterations"]
+        hops = HOPS[scheme]
+        floor = floor_us[hops] * its
+        rows.append({"scheme": scheme, "hops_per_iteration": hops, "iterations": its, "per_step_us": step,
+                     "per_step_runs_us": [r["per_step_us"] for r in runs], "floor_us": floor,
+                     "ratio": step / floor, "critical_models_us": statistics.median(r["critical_models_us"] for r in runs),
+                     "ratio_without_models": (step - statistics.median(r["critical_models_us"] for r in runs)) / floor})
+    return {"floor_us_per_step": floor_us, "rows": rows, "floor_runs": floors}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a tenth of the simulated time everywhere (smoke run)")
-    ap.add_argument("--repeats", type=int, default=5, help="interleaved repeats of the overhead runs")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the overhead runs")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "bench.json")
+    ap.add_argument("--no-peers", action="store_true", help="skip HELICS and mosaik (the bench extra)")
     ap.add_argument("--only-overheads", action="store_true",
                     help="re-measure the observer overheads only, into the existing --out file")
     args = ap.parse_args()
@@ -96,9 +141,23 @@ def main() -> int:
     started = time.perf_counter()
     res: dict = {"date": datetime.now(UTC).isoformat(), "cpu": cpu_model(), "quick": args.quick,
                  "command": "python bench/bench.py" + (" --quick" if args.quick else "")}
+    os.environ.setdefault("COSIM_LOWLATENCY", "1")  # what cosim launch uses, for every pattern here
     res["codec_us"] = codec_cost()
     res["zenoh_rtt"] = zenoh_rtt()
     print(f"zenoh: {res['zenoh_rtt']}", file=sys.stderr, flush=True)
+    # the targets of issue 11, as a user runs them (the paper: 26.26 s co-simulation, 13.48 s mono)
+    res["targets"] = {
+        "default_1e-4": whole_command(["cosim.macro_step_s=1e-4"] + (["scenario.duration_s=0.5"] if args.quick else [])),
+        "jacobi_1e-4": whole_command(["cosim.macro_step_s=1e-4", "cosim.scheme=jacobi"]
+                                     + (["scenario.duration_s=0.5"] if args.quick else [])),
+        "default_1e-5": whole_command(["scenario.duration_s=0.5"] if args.quick else []),
+    }
+    print(f"targets: {res['targets']}", file=sys.stderr, flush=True)
+    res["vs_floor"] = schemes_vs_floor(1 if args.quick else 3, 0.5 if args.quick else 5.0, 3000 if args.quick else 20000)
+    if not args.no_peers:
+        from bench_floor import measure as floor_measure
+
+        res["peers"] = floor_measure(patterns=(), n=5000, reps=1, peers=True)["rows"]
     res["mono"] = mono(args.quick)
     print(f"mono: {res['mono']}", file=sys.stderr, flush=True)
     # in-process: the paper scenario at 1e-4 s; at 1e-5 s the short one (same physics, a 10 mm block,
@@ -108,7 +167,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         in_process(PAPER, ["scenario.duration_s=0.01"], Path(tmp) / "warm")
         for path, h, duration in cases:
-            for scheme in SCHEMES:
+            for scheme in HOPS:
                 m = in_process(path, [f"scenario.duration_s={duration}", f"cosim.macro_step_s={h}",
                                       f"cosim.scheme={scheme}"], Path(tmp) / "run")
                 m.update(h=h, scheme=scheme, duration_s=duration, scenario=path.name)
@@ -117,11 +176,11 @@ def main() -> int:
     # distributed: three processes on loopback, recording on (the default), the paper scenario
     res["distributed"] = []
     for path, h, duration in cases:
-        for scheme in SCHEMES:
+        for scheme in HOPS:
             d = distributed(scheme, h, duration, record=True, scenario=path)
             res["distributed"].append(d)
             print(f"distributed {scheme} h={h:g}: {d['per_step_us']:.0f} us/step", file=sys.stderr, flush=True)
-    res["overheads"] = overheads(args.repeats, 0.45 * (0.5 if args.quick else 1.0))
+    res["overheads"] = overheads(1 if args.quick else args.repeats, 0.45 * (0.5 if args.quick else 1.0))
     res["bench_wall_s"] = time.perf_counter() - started
     res["markdown"] = table(res)
     print(res["markdown"])
@@ -134,15 +193,41 @@ def main() -> int:
 def table(res: dict) -> str:
     m, rtt = res["mono"], res["zenoh_rtt"]
     repeats = len(res["overheads"][0]["runs"]["plain"])
+    t = res["targets"]
     lines = [f"Benchmark of {res['date'][:10]} on {res['cpu']} (2 cores), `{res['command']}`", "",
-             f"- Zenoh round trip, two Python processes on loopback: median {rtt['median_us']:.0f} us, "
-             f"p99 {rtt['p99_us']:.0f} us; codec encode + decode of a step message {res['codec_us']:.1f} us",
-             f"- `cosim mono` paper scenario, {m['duration_s']:g} s at 1e-5 s: {m['plain_stepping_s']:.2f} s stepping, "
-             f"{m['plain_process_s']:.2f} s process (paper: {PAPER_MONO_S} s at 1e-4 s on an i9-9900); with its "
-             f"MCAP ({m['mcap_mb']:.0f} MB) {m['recorded_process_s']:.2f} s process", "",
-             "| scheme | h [s] | scenario, simulated [s] | in-process [us/step] | in-process, whole run [s] | "
-             "distributed [us/step] | distributed, whole run [s] | iterations/step |",
-             "|---|---|---|---|---|---|---|---|"]
+             "The main job, `cosim launch scenarios/paper.toml` (three processes on loopback, recording on), "
+             "whole command from start to exit:", "",
+             "| case | whole command [s] | of which stepping [s] | iterations/step | target (goal) [s] | paper [s] |",
+             "|---|---|---|---|---|---|",
+             f"| default scheme (iterative), h = 1e-4 s, `--set cosim.macro_step_s=1e-4` | "
+             f"{t['default_1e-4']['process_s']:.1f} | {t['default_1e-4']['stepping_s']:.1f} | "
+             f"{t['default_1e-4']['mean_iterations']:.2f} | 26 (10) | {PAPER_COSIM_S} |",
+             f"| jacobi, h = 1e-4 s | {t['jacobi_1e-4']['process_s']:.1f} | {t['jacobi_1e-4']['stepping_s']:.1f} | 1 | "
+             f"10 (5) | - |",
+             f"| default scheme, h = 1e-5 s (no `--set`) | {t['default_1e-5']['process_s']:.1f} | "
+             f"{t['default_1e-5']['stepping_s']:.1f} | {t['default_1e-5']['mean_iterations']:.2f} | 240 (90) | - |", "",
+             "Per macro step beside the floor: the bare Zenoh pattern with the same hops per iteration (two worker "
+             "processes exchanging ~58 bytes directly, spin-yield receive, a coordinator granting ahead and "
+             "taking batches of 64; `bench/bench_floor.py`), measured interleaved with ours in the same run, "
+             "times the iterations (paper scenario, h = 1e-4 s):", "",
+             "| scheme | hops/iteration | iterations/step | ours [us/step] | floor [us/step] | ours / floor | "
+             "models on the critical path [us/step] | (ours - models) / floor |", "|---|---|---|---|---|---|---|---|"]
+    for r in res["vs_floor"]["rows"]:
+        lines.append(f"| {r['scheme']} | {r['hops_per_iteration']} | {r['iterations']:.2f} | {r['per_step_us']:.0f} | "
+                     f"{r['floor_us']:.0f} | {r['ratio']:.2f} | {r['critical_models_us']:.0f} | "
+                     f"{r['ratio_without_models']:.2f} |")
+    if res.get("peers"):
+        lines += ["", "Other co-simulation middleware, the same exchange (two participants, one exchange per step, "
+                      "loopback): " + "; ".join(f"{p['pattern']} {p['median_us']:.0f} us/step" for p in res["peers"])]
+    lines += ["",
+              f"- Zenoh round trip, two Python processes on loopback: median {rtt['median_us']:.0f} us, "
+              f"p99 {rtt['p99_us']:.0f} us; codec encode + decode of an output message {res['codec_us']:.1f} us",
+              f"- `cosim mono` paper scenario, {m['duration_s']:g} s at 1e-5 s: {m['plain_stepping_s']:.2f} s stepping, "
+              f"{m['plain_process_s']:.2f} s process (paper: {PAPER_MONO_S} s at 1e-4 s on an i9-9900); with its "
+              f"MCAP ({m['mcap_mb']:.0f} MB) {m['recorded_process_s']:.2f} s process", "",
+              "| scheme | h [s] | scenario, simulated [s] | in-process [us/step] | in-process, whole run [s] | "
+              "distributed [us/step] | distributed, stepping [s] | iterations/step |",
+              "|---|---|---|---|---|---|---|---|"]
     for ip, d in zip(res["in_process"], res["distributed"], strict=True):
         lines.append(f"| {ip['scheme']} | {ip['h']:g} | {ip['scenario']}, {ip['duration_s']:g} | {ip['per_step_us']:.0f} | "
                      f"{ip['wall_s']:.2f} | {d['per_step_us']:.0f} | {d['stepping_s']:.1f} | "

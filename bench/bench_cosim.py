@@ -20,9 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import scenario
+from cosim import algorithms, scenario
 from cosim.participant import Participant
-from cosim import algorithms
 from master_node import harness
 
 ROOT = Path(__file__).resolve().parents[1]

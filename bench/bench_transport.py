@@ -24,15 +24,16 @@ sys.path.insert(0, str(ROOT))
 
 from cosim import codec  # noqa: E402
 from cosim.transport import Bus, config, free_port  # noqa: E402
-from schemas.messages import Step  # noqa: E402
+from schemas.messages import Output  # noqa: E402
 
 
 def codec_cost(n: int = 50000) -> float:
-    msg = Step(run="bench", name="robot", instance="0123456789ab", seq=1, step=10, iteration=0, micro_index=100,
-               n_micro=10, t=1e-3, h=1e-4, save=True, restore=False, inputs=np.random.rand(2, 6).tolist())
+    """Encode + decode of one data-plane message (a participant's outputs)."""
+    msg = Output(run="bench", name="robot", instance="0123456789ab", step=10, iteration=0,
+                 outputs=np.random.rand(6).tolist())
     t = time.perf_counter()
     for _ in range(n):
-        codec.decode("step", codec.encode(msg), "bench")
+        codec.decode("output", codec.encode(msg), "bench")
     return (time.perf_counter() - t) / n * 1e6
 
 
@@ -90,9 +91,13 @@ def distributed(scheme: str, h: float, duration: float, record: bool = True, vie
         s = json.loads((out / "summary.json").read_text())
     steps = s["rows"] - 1
     compute = sum(p["compute_s"] for p in s["participants"].values())
+    # the models' time on the critical path: both at once (jacobi-like) or one after the other
+    each = [p["compute_s"] for p in s["participants"].values()]
+    critical = max(each) if scheme in ("jacobi", "parallel-iterative") else sum(each)
     return {"scheme": scheme, "h": h, "duration_s": duration, "scenario": scenario.name, "record": record,
             "view": view, "macro_steps": steps, "stepping_s": s["wall_time_s"],
             "per_step_us": 1e6 * s["wall_time_s"] / steps, "models_us_per_step": 1e6 * compute / steps,
+            "critical_models_us": 1e6 * critical / steps, "total_wall_s": s["total_wall_s"],
             "mean_iterations": s["mean_iterations"]}
 
 

@@ -1,9 +1,10 @@
 """Rerun view of a run, as an observer: fed with bus messages, live (``cosim view``) or from an
 MCAP recording (``cosim replay --rerun``); the same code serves both.
 
-Each accepted macro step (the last result of a step, known when the next step starts) becomes
-one row of column buffers; rows go to Rerun in batches with ``send_columns`` (one call per entity
-per batch, not one per value), so the view keeps up with h = 1e-5 s runs. Plots are named after
+Each accepted macro step (the last record of a step in the participants' ``results`` blocks,
+known when a record of the next step comes) becomes one row of column buffers; blocks are
+handled with numpy, whole, and rows go to Rerun in batches with ``send_columns`` (one call per
+entity per batch, not one per value), so the view keeps up with h = 1e-5 s runs. Plots are named after
 the paper's figures; a blueprint lays them out, beside a 3D view of block and tool path.
 """
 
@@ -13,30 +14,19 @@ import contextlib
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgspec
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from cosim import codec, timeseries
+from cosim import codec, records, timeseries
 
 BATCH = 4096
+HOLD = 65536  # accepted steps kept waiting for a participant that sends none, before dropping them
 SINKS = ("spawn", "connect", "save", "serve")
 
-
-class _ViewResult(msgspec.Struct):
-    """The fields of a result the view uses (decoding only these is several times cheaper)."""
-
-    name: str
-    step: int
-    t: float
-    outputs: list[float]
-    observe: list[float]
-
-
-_RESULT = msgspec.json.Decoder(_ViewResult)
 
 # entity path -> time-series column, in the paper's numbering and naming
 PLOTS: dict[str, str] = {
@@ -124,16 +114,28 @@ def open_stream(sink: list[str], run: str, with_reference: bool) -> rr.Recording
     return rec
 
 
+class _Accepted(NamedTuple):
+    """Accepted records of one participant not yet in a row, in step order."""
+
+    step: np.ndarray
+    t: np.ndarray
+    observe: np.ndarray
+    iterations: np.ndarray
+    residual: np.ndarray
+
+
 class RerunView:
     def __init__(self, rec: rr.RecordingStream, reference: np.ndarray | None = None) -> None:
         self.rec = rec
         self.columns: dict[str, tuple[str, ...]] = {}  # participant -> its observed columns
-        self.last: dict[str, Any] = {}  # participant -> latest result of the current step
-        self.iterations: dict[str, int] = {}
-        self.residual: dict[str, float] = {}
+        # participant -> its latest record (a one-record array), how many attempts at its step so
+        # far, and the residual between the last two of them: the step is not known to be over yet
+        self.last: dict[str, tuple[np.ndarray, int, float]] = {}
+        self.accepted: dict[str, list[_Accepted]] = {}
+        self.emitted = -1  # the highest step index that became a row (or was dropped)
         self.rows: list[np.ndarray] = []
-        self.partial: dict[int, list[Any]] = {}  # step -> [row, participants in it, iterations, residual]
-        self.buffers: dict[str, list[float]] = {"t": [], "iterations": [], "residual": []}
+        self.buffers: dict[str, list[np.ndarray]] = {"t": [], "iterations": [], "residual": []}
+        self.pending_rows = 0
         self.reference = reference  # time series of a reference run (eq. 1 error plots)
         self.block_logged = False
         self.steps = 0
@@ -150,26 +152,20 @@ class RerunView:
             except codec.DecodeError:
                 return
             self.columns[ann.name] = tuple(ann.columns)
-            self._index[ann.name] = np.array([timeseries.INDEX[c] for c in ann.columns if c in timeseries.INDEX])
+            self._index[ann.name] = np.array([timeseries.INDEX[c] for c in ann.columns if c in timeseries.INDEX],
+                                             dtype=np.int64)
         elif kind == "init" and not self.block_logged:
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 self._log_block(json.loads(payload)["scenario"])
-        elif kind == "result":
+        elif kind == "results":
             try:
-                res = _RESULT.decode(payload)
-            except msgspec.DecodeError:
+                msg = codec.decode("results", payload)
+                block = records.unpack(msg)
+            except (codec.DecodeError, records.RecordError):
                 return
-            prev = self.last.get(res.name)
-            if prev is not None and res.step != prev.step:
-                self._accept(res.name, prev)
-            if prev is not None and res.step == prev.step:
-                self.iterations[res.name] = self.iterations.get(res.name, 1) + 1
-                pairs = zip(res.outputs, prev.outputs, strict=False)
-                self.residual[res.name] = max((abs(a - b) for a, b in pairs), default=0.0)
-            else:
-                self.iterations[res.name] = 1
-                self.residual[res.name] = 0.0
-            self.last[res.name] = res
+            if len(block) and msg.name in self.columns:  # unannounced: no row has room for it
+                self._records(msg.name, block)
+                self._emit()
         elif kind == "stop":
             # a participant's last results may still be on their way by another route: its bye
             # comes after them on the same one
@@ -182,41 +178,100 @@ class RerunView:
             if self.stopped_at is not None and self.byes >= set(self.columns):
                 self.close()
 
-    def _accept(self, name: str, res: Any) -> None:
-        """The final result of ``name`` for its step. Rows are assembled per step index, not in
-        arrival order: results of different participants reach an observer by different routes."""
-        entry = self.partial.get(res.step)
-        if entry is None:
-            entry = self.partial[res.step] = [np.full(len(timeseries.NAMES), np.nan), set(), 1, 0.0]
-        row, names = entry[0], entry[1]
-        idx = self._index.get(name)
-        if idx is not None and len(idx) == len(res.observe):
-            row[idx] = res.observe
-        row[0] = res.t
-        names.add(name)
-        entry[2] = max(entry[2], self.iterations.get(name, 1))
-        entry[3] = max(entry[3], self.residual.get(name, 0.0))
-        self._emit()
+    def _records(self, name: str, block: np.ndarray) -> None:
+        """One participant's block, in its order: the last record of each run of one step is the
+        accepted one, with the run's length (iterations) and its last change of the outputs."""
+        prev = self.last.get(name)
+        if prev is not None and prev[0].dtype == block.dtype:
+            rec, carried, carried_residual = np.concatenate([prev[0], block]), prev[1], prev[2]
+        else:
+            if prev is not None:  # another layout: that participant started over; its last step is done
+                self._accept(name, prev[0], np.array([prev[1]]), np.array([prev[2]]))
+            rec, carried, carried_residual = block, 1, 0.0
+        step = rec["step"]
+        n = len(rec)
+        first = np.ones(n, bool)
+        first[1:] = step[1:] != step[:-1]
+        index = np.arange(n)
+        run_start = np.maximum.accumulate(np.where(first, index, 0))
+        iterations = index - run_start + 1
+        iterations[run_start == 0] += carried - 1
+        outputs = rec["outputs"]
+        residual = np.zeros(n)
+        if n > 1 and outputs.shape[1]:
+            residual[1:] = np.abs(outputs[1:] - outputs[:-1]).max(axis=1)
+        residual[first] = 0.0
+        residual[0] = carried_residual  # the carried record's own (0 if there is none)
+        done = np.flatnonzero(first[1:])  # a record followed by one of another step
+        self._accept(name, rec[done], iterations[done], residual[done])
+        self.last[name] = (rec[-1:].copy(), int(iterations[-1]), float(residual[-1]))
+
+    def _accept(self, name: str, rec: np.ndarray, iterations: np.ndarray, residual: np.ndarray) -> None:
+        if len(rec):
+            self.accepted.setdefault(name, []).append(_Accepted(
+                rec["step"].copy(), rec["t"].copy(), rec["observe"].copy(), iterations.astype(np.float64),
+                residual.astype(np.float64)))
+
+    def _take(self, name: str) -> _Accepted | None:
+        """``name``'s accepted records as one, one per step (the later wins), newer than the rows."""
+        parts = self.accepted.get(name)
+        if not parts:
+            return None
+        a = parts[0] if len(parts) == 1 else _Accepted(*(np.concatenate(c) for c in zip(*parts, strict=True)))
+        steps, first_in_rev = np.unique(a.step[::-1], return_index=True)
+        keep = len(a.step) - 1 - first_in_rev
+        keep = keep[steps > self.emitted]
+        a = _Accepted(a.step[keep], a.t[keep], a.observe[keep], a.iterations[keep], a.residual[keep])
+        self.accepted[name] = [a] if len(a.step) else []
+        return a if len(a.step) else None
 
     def _emit(self, final: bool = False) -> None:
-        """Rows of the complete steps, in step order; an incomplete step holds back the later ones
-        (at the end, or when far behind, it is dropped)."""
-        needed = set(self.columns)
-        while self.partial:
-            step = min(self.partial)
-            row, names, iterations, residual = self.partial[step]
-            if not (needed and names >= needed):
-                if not final and len(self.partial) < 256:
-                    return
-                del self.partial[step]
-                continue
-            del self.partial[step]
-            self.rows.append(row)
-            self.buffers["t"].append(row[0])
-            self.buffers["iterations"].append(float(iterations))
-            self.buffers["residual"].append(float(residual))
-            if len(self.rows) >= BATCH:
-                self.flush()
+        """Rows of the steps every participant has, in step order. Results of different
+        participants reach an observer by different routes, so a step waits until every
+        participant is past it; at the end, or when one sends nothing for long, it is dropped."""
+        needed = list(self.columns)
+        if not needed:
+            if final:
+                self.accepted.clear()
+            return
+        taken = {name: self._take(name) for name in needed}
+        have = {name: a for name, a in taken.items() if a is not None}
+        if len(have) < len(needed):
+            if not final and all(len(a.step) < HOLD for a in have.values()):
+                return
+            self.emitted = max([self.emitted, *(int(a.step[-1]) for a in have.values())])
+            self.accepted.clear()
+            return
+        horizon = max(int(a.step[-1]) for a in have.values()) if final else min(int(a.step[-1]) for a in have.values())
+        common = None
+        for a in have.values():
+            s = a.step[a.step <= horizon]
+            common = s if common is None else np.intersect1d(common, s, assume_unique=True)
+        assert common is not None
+        if len(common):
+            rows = np.full((len(common), len(timeseries.NAMES)), np.nan)
+            iterations = np.ones(len(common))
+            residual = np.zeros(len(common))
+            for name, a in have.items():
+                at = np.searchsorted(a.step, common)
+                idx = self._index.get(name)
+                if idx is not None and len(idx) == a.observe.shape[1]:
+                    rows[:, idx] = a.observe[at]
+                np.maximum(iterations, a.iterations[at], out=iterations)
+                np.maximum(residual, a.residual[at], out=residual)
+                rows[:, 0] = a.t[at]  # the same t in every participant's record
+            self.rows.append(rows)
+            self.buffers["t"].append(rows[:, 0])
+            self.buffers["iterations"].append(iterations)
+            self.buffers["residual"].append(residual)
+            self.pending_rows += len(rows)
+        self.emitted = max(self.emitted, horizon)
+        for name, a in have.items():  # what is past the horizon waits for the others
+            later = a.step > horizon
+            self.accepted[name] = [_Accepted(a.step[later], a.t[later], a.observe[later], a.iterations[later],
+                                             a.residual[later])] if later.any() else []
+        if self.pending_rows >= BATCH or final:
+            self.flush()
 
     def _log_block(self, sc: dict[str, Any]) -> None:
         wp, cut, tool = sc["workpiece"], sc["cutting"], sc["tool"]
@@ -235,8 +290,8 @@ class RerunView:
     def flush(self) -> None:
         if not self.rows:
             return
-        data = np.array(self.rows)
-        t = np.array(self.buffers["t"])
+        data = np.vstack(self.rows)
+        t = np.concatenate(self.buffers["t"])
         times = [rr.TimeColumn("sim_time", duration=t)]
         for entity, col in PLOTS.items():
             self.rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=data[:, timeseries.INDEX[col]]))
@@ -245,9 +300,9 @@ class RerunView:
             acc = np.gradient(vx, t)
             self.rec.send_columns("fig7_robot_acceleration/x", indexes=times, columns=rr.Scalars.columns(scalars=acc))
         self.rec.send_columns("coupling/iterations", indexes=times,
-                              columns=rr.Scalars.columns(scalars=np.array(self.buffers["iterations"])))
+                              columns=rr.Scalars.columns(scalars=np.concatenate(self.buffers["iterations"])))
         self.rec.send_columns("coupling/residual", indexes=times,
-                              columns=rr.Scalars.columns(scalars=np.array(self.buffers["residual"])))
+                              columns=rr.Scalars.columns(scalars=np.concatenate(self.buffers["residual"])))
         if self.reference is not None:
             ref = self.reference
             idx = np.searchsorted(ref["t_s"], t - 1e-12)
@@ -262,8 +317,9 @@ class RerunView:
         pts = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
         if len(pts) and np.all(np.isfinite(pts)):
             self.rec.log(f"world/tool_path/{self.steps}", rr.Points3D(pts, radii=2e-4, colors=[[220, 120, 40]]))
-        self.steps += len(self.rows)
+        self.steps += len(data)
         self.rows = []
+        self.pending_rows = 0
         for buf in self.buffers.values():
             buf.clear()
 
@@ -271,8 +327,8 @@ class RerunView:
         if self.closed:
             return
         self.closed = True
-        for name, res in list(self.last.items()):
-            self._accept(name, res)
+        for name, (rec, iterations, residual) in self.last.items():
+            self._accept(name, rec, np.array([iterations]), np.array([residual]))
         self.last.clear()
         self._emit(final=True)
         self.flush()
@@ -282,9 +338,6 @@ class RerunView:
         self.close()
         self.rec.flush()
         self.rec.disconnect()
-
-
-__all__ = ["RerunView", "open_stream", "blueprint", "SINKS"]
 
 
 __all__ = ["RerunView", "open_stream", "blueprint", "SINKS"]

@@ -15,11 +15,14 @@ one.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -32,6 +35,7 @@ import schemas
 from cosim import __version__
 
 CHUNK_BYTES = 256 * 1024
+COMPRESSION = CompressionType.LZ4
 
 
 def message_kind(key: str) -> str | None:
@@ -45,11 +49,11 @@ def message_kind(key: str) -> str | None:
 class McapLog:
     """An MCAP file of bus messages; ``add`` is thread-safe and cheap, ``drain`` writes."""
 
-    def __init__(self, path: str | Path, run: str) -> None:
+    def __init__(self, path: str | Path, run: str, compression: CompressionType = COMPRESSION) -> None:
         self.path = Path(path)
         self.run = run
         self._fh = open(self.path, "wb")  # noqa: SIM115 (owned until close)
-        self.writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.LZ4)
+        self.writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=compression)
         self.writer.start(profile="", library=f"cosim {__version__}")
         self._schemas = {name: self.writer.register_schema(f"cosim.{name}", "jsonschema", schemas.text(name))
                          for name in schemas.MESSAGES}
@@ -216,22 +220,27 @@ def check_recording(path: str | Path) -> str:
 
 
 def read_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel, Message]]:
-    """Every message of a (possibly truncated) MCAP file, in file order, with plain mcap."""
+    """Every message of a (possibly truncated) MCAP file, in file order, with plain mcap, one
+    chunk in memory at a time."""
+    with open(path, "rb") as fh:
+        yield from _read_messages(fh)
+
+
+def _read_messages(fh: BinaryIO) -> Iterator[tuple[Schema | None, Channel, Message]]:
     schemas_by_id: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    with open(path, "rb") as fh:
-        reader = StreamReader(fh, emit_chunks=False)
-        try:
-            for rec in reader.records:
-                if isinstance(rec, Schema):
-                    schemas_by_id[rec.id] = rec
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
-                elif isinstance(rec, Message) and rec.channel_id in channels:
-                    ch = channels[rec.channel_id]
-                    yield schemas_by_id.get(ch.schema_id), ch, rec
-        except (McapError, EOFError, ValueError, OSError, struct.error):
-            return  # a truncated tail: everything before it was yielded
+    reader = StreamReader(fh, emit_chunks=False)
+    try:
+        for rec in reader.records:
+            if isinstance(rec, Schema):
+                schemas_by_id[rec.id] = rec
+            elif isinstance(rec, Channel):
+                channels[rec.id] = rec
+            elif isinstance(rec, Message) and rec.channel_id in channels:
+                ch = channels[rec.channel_id]
+                yield schemas_by_id.get(ch.schema_id), ch, rec
+    except (McapError, EOFError, ValueError, OSError, struct.error):
+        return  # a truncated tail: everything before it was yielded
 
 
 def paced(path: str | Path, speed: float) -> Iterator[tuple[Schema | None, Channel, Message]]:
@@ -270,7 +279,8 @@ def recover(src: str | Path, dst: str | Path) -> int:
     return count
 
 
-FIELD_UNITS = {"t": "t_s", "h": "h_s", "work": "work_J", "compute_s": "compute_s"}
+FIELD_UNITS = {"t": "t_s", "h": "h_s", "work": "work_J", "compute_s": "compute_s", "step_timeout_s": "step_timeout_s"}
+EXPORT_ROWS = 65536  # rows buffered per table before they are written (a Parquet row group)
 
 
 def _port_names(ports: list[dict[str, Any]]) -> list[str]:
@@ -283,118 +293,394 @@ def _port_names(ports: list[dict[str, Any]]) -> list[str]:
     return names
 
 
-def export_csv(path: str | Path, out_dir: str | Path, parquet: bool = False) -> list[Path]:
-    """One CSV (or Parquet) table per channel; columns are the schema's fields, arrays spread over
-    one column per component, named after the participant's announced ports and columns (units)."""
-    import csv
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    rows: dict[str, list[dict[str, Any]]] = {}
-    names: dict[str, dict[str, list[str]]] = {}
-    for _schema, channel, message in read_messages(path):
-        body = json.loads(message.data)
-        topic = channel.topic
-        participant = topic.split("/")[2]
-        if body.get("type") == "announce":
-            names[participant] = {"inputs": _port_names(body["inputs"]), "outputs": _port_names(body["outputs"]),
-                                  "observe": list(body["columns"])}
-        flat: dict[str, Any] = {"log_time_ns": message.log_time, "publish_time_ns": message.publish_time,
-                                "sequence": message.sequence}
-        labels = names.get(participant, {})
-        for key, value in body.items():
-            if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value):
-                cols = labels.get(key) if key in ("outputs", "observe") else None
-                for i, v in enumerate(value):
-                    flat[cols[i] if cols and i < len(cols) else f"{key}_{i}"] = v
-            elif isinstance(value, list) and value and all(isinstance(v, list) for v in value):  # input polynomial
-                cols = labels.get("inputs")
-                for i, row in enumerate(value):
-                    for j, v in enumerate(row):
-                        flat[f"inputs_s{i}_{cols[j] if cols and j < len(cols) else j}"] = v
-            elif isinstance(value, (dict, list)):
-                flat[key] = json.dumps(value)
-            else:
-                flat[FIELD_UNITS.get(key, key)] = value
-        rows.setdefault(topic, []).append(flat)
-    files = []
-    for topic, items in rows.items():
-        fields: list[str] = []
-        for item in items:
-            fields += [k for k in item if k not in fields]
-        stem = "_".join(topic.split("/")[2:])
-        if parquet:
-            import pyarrow as pa
-            import pyarrow.parquet as pq
-
-            target = out / f"{stem}.parquet"
-            pq.write_table(pa.Table.from_pylist([{k: item.get(k) for k in fields} for item in items]), target)
+def _flatten(body: dict[str, Any], labels: dict[str, list[str]]) -> dict[str, Any]:
+    """One message as one row: arrays spread over one column per component (named after the
+    participant's ports and columns), nested values as JSON text."""
+    flat: dict[str, Any] = {}
+    for key, value in body.items():
+        if isinstance(value, list) and value and all(isinstance(v, (int, float)) for v in value):
+            cols = labels.get(key) if key in ("outputs", "observe") else None
+            for i, v in enumerate(value):
+                flat[cols[i] if cols and len(cols) == len(value) else f"{key}_{i}"] = v
+        elif isinstance(value, (dict, list)):
+            flat[key] = json.dumps(value)
         else:
-            target = out / f"{stem}.csv"
-            with open(target, "w", newline="", encoding="utf-8") as fh:
-                writer = csv.DictWriter(fh, fieldnames=fields)
-                writer.writeheader()
-                writer.writerows(items)
-        files.append(target)
-    return files
+            flat[FIELD_UNITS.get(key, key)] = value
+    return flat
+
+
+def _record_columns(dtype: Any, labels: dict[str, list[str]]) -> list[tuple[str, str, tuple[Any, ...]]]:
+    """(column, record field, its index in the field's array) of every column of a ``results`` table."""
+    every = slice(None)
+    out: list[tuple[str, str, tuple[Any, ...]]] = []
+    for field in dtype.names:
+        shape = dtype[field].shape
+        if field == "inputs":
+            names = labels.get("inputs")
+            if not names or len(names) != shape[1]:
+                names = [str(j) for j in range(shape[1])]
+            out += [(f"inputs_s{i}_{names[j]}", field, (every, i, j)) for i in range(shape[0]) for j in range(shape[1])]
+        elif shape:
+            names = labels.get(field)
+            if not names or len(names) != shape[0]:
+                names = [f"{field}_{j}" for j in range(shape[0])]
+            out += [(names[j], field, (every, j)) for j in range(shape[0])]
+        else:
+            out.append((FIELD_UNITS.get(field, field), field, (every,)))
+    return out
+
+
+class _TableOut:
+    """One exported table, written in batches as its rows come: CSV and/or Parquet. A batch is
+    written on ``pool`` (Arrow releases the GIL while it formats and compresses), so tables are
+    written in parallel with each other and with the reading; one batch per table in flight."""
+
+    def __init__(self, stem: str, schema: Any, csv_dir: Path | None, parquet_dir: Path | None,
+                 pool: ThreadPoolExecutor) -> None:
+        import csv
+
+        import pyarrow.csv as pacsv
+        import pyarrow.parquet as pq
+
+        self.schema = schema
+        self.pool = pool
+        self.paths: list[Path] = []
+        self.csv = self.parquet = None
+        if csv_dir is not None:
+            path = csv_dir / f"{stem}.csv"
+            with open(path, "w", newline="", encoding="utf-8") as fh:  # Arrow would quote every header name
+                csv.writer(fh).writerow(schema.names)
+            self._csv_fh = open(path, "ab")  # noqa: SIM115 (closed in close)
+            self.csv = pacsv.CSVWriter(self._csv_fh, schema,
+                                       write_options=pacsv.WriteOptions(include_header=False, quoting_style="needed"))
+            self.paths.append(path)
+        if parquet_dir is not None:
+            path = parquet_dir / f"{stem}.parquet"
+            self.parquet = pq.ParquetWriter(path, schema)
+            self.paths.append(path)
+        self.pending: list[Any] = []
+        self.rows = 0
+        self._writing: Future[None] | None = None
+        self.closed = False
+
+    def add(self, table: Any) -> None:
+        self.pending.append(table)
+        self.rows += table.num_rows
+        if self.rows >= EXPORT_ROWS:
+            self.flush()
+
+    def _write(self, table: Any) -> None:
+        if self.csv is not None:
+            self.csv.write_table(table)
+        if self.parquet is not None:
+            self.parquet.write_table(table)
+
+    def _wait(self) -> None:
+        if self._writing is not None:
+            writing, self._writing = self._writing, None
+            writing.result()
+
+    def flush(self) -> None:
+        import pyarrow as pa
+
+        if not self.pending:
+            return
+        table = pa.concat_tables(self.pending)
+        self.pending, self.rows = [], 0
+        self._wait()
+        self._writing = self.pool.submit(self._write, table)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            self.flush()
+            self._wait()
+        finally:
+            if self.csv is not None:
+                self.csv.close()
+                self._csv_fh.close()
+            if self.parquet is not None:
+                self.parquet.close()
+
+
+def _arrow_type(seen: set[type]) -> Any:
+    """The column type of the JSON values seen in it: numbers stay numbers, anything mixed is text."""
+    import pyarrow as pa
+
+    kinds = seen - {type(None)}
+    if kinds == {bool}:
+        return pa.bool_()
+    if kinds and kinds <= {int, float}:
+        return pa.float64() if float in kinds else pa.int64()
+    return pa.string()
+
+
+class _Exporter:
+    """The tables of one export: ``results`` rows written as their blocks come, every other
+    channel's rows spilled (its columns are known only once all its rows are seen) and written
+    at the end."""
+
+    STAMPS = ("log_time_ns", "publish_time_ns", "sequence")
+
+    def __init__(self, path: Path, csv_dir: Path | None, parquet_dir: Path | None, spill_dir: Path,
+                 pool: ThreadPoolExecutor) -> None:
+        import msgspec
+
+        self.path, self.csv_dir, self.parquet_dir, self.spill_dir, self.pool = path, csv_dir, parquet_dir, spill_dir, pool
+        self.labels: dict[str, dict[str, list[str]]] = {}  # participant -> names of its ports and columns
+        self.blocks: dict[str, tuple[_TableOut, Any, list[tuple[str, str, tuple[Any, ...]]]]] = {}
+        self.spills: dict[str, tuple[BinaryIO, dict[str, set[type]]]] = {}
+        self.order: list[str] = []  # channels in the order they first appear
+        self._encode = msgspec.json.Encoder().encode
+
+    def _bad(self, topic: str, message: Message, why: str) -> RecordingError:
+        return RecordingError(f"{self.path}: {topic} message {message.sequence}: {why}")
+
+    def results(self, topic: str, participant: str, message: Message) -> None:
+        import numpy as np
+        import pyarrow as pa
+
+        from cosim import codec, records
+
+        try:
+            rec = records.unpack(codec.decode("results", message.data))
+        except (codec.DecodeError, records.RecordError) as exc:
+            raise self._bad(topic, message, str(exc)) from None
+        if topic not in self.blocks:
+            cols = _record_columns(rec.dtype, self.labels.get(participant, {}))
+            names = [*self.STAMPS, *(c for c, _f, _i in cols)]
+            if len(set(names)) != len(names):  # an observed column named like a field: prefix it
+                cols = [(f"{f}_{c}" if names.count(c) > 1 else c, f, i) for c, f, i in cols]
+            fields = [pa.field(k, pa.int64()) for k in self.STAMPS]
+            fields += [pa.field(c, pa.from_numpy_dtype(rec.dtype[f].base)) for c, f, _i in cols]
+            table = _TableOut(_stem(topic), pa.schema(fields), self.csv_dir, self.parquet_dir, self.pool)
+            self.blocks[topic] = (table, rec.dtype, cols)
+            self.order.append(topic)
+        table, dtype, cols = self.blocks[topic]
+        if rec.dtype != dtype:
+            raise self._bad(topic, message, f"n_inputs, n_outputs, n_observe = {_sizes(rec.dtype)}, expected "
+                                            f"{_sizes(dtype)} (the channel's first block)")
+        stamps = (message.log_time, message.publish_time, message.sequence)
+        arrays = [pa.array(np.full(len(rec), v, np.int64)) for v in stamps]
+        arrays += [pa.array(np.ascontiguousarray(rec[f][i])) for _c, f, i in cols]
+        table.add(pa.Table.from_arrays(arrays, schema=table.schema))
+
+    def other(self, topic: str, participant: str, message: Message) -> None:
+        try:
+            body = json.loads(message.data)
+        except ValueError as exc:
+            raise self._bad(topic, message, f"not JSON ({exc})") from None
+        if not isinstance(body, dict):
+            raise self._bad(topic, message, f"a JSON {type(body).__name__}, expected an object")
+        if body.get("type") == "announce":
+            try:
+                self.labels[participant] = {"inputs": _port_names(body["inputs"]),
+                                            "outputs": _port_names(body["outputs"]), "observe": list(body["columns"])}
+            except (KeyError, TypeError) as exc:
+                raise self._bad(topic, message, f"announce without valid ports ({exc!r})") from None
+        flat = {"log_time_ns": message.log_time, "publish_time_ns": message.publish_time,
+                "sequence": message.sequence, **_flatten(body, self.labels.get(participant, {}))}
+        if topic not in self.spills:
+            self.spills[topic] = (open(self.spill_dir / f"{len(self.spills)}.jsonl", "wb"), {})  # noqa: SIM115
+            self.order.append(topic)
+        spill, types = self.spills[topic]
+        for k, v in flat.items():
+            types.setdefault(k, set()).add(type(v))
+        spill.write(self._encode(flat) + b"\n")
+
+    def close(self) -> None:
+        """Closes what is open, whether or not the export got to its end."""
+        for table, _dtype, _cols in self.blocks.values():
+            table.close()
+        for spill, _types in self.spills.values():
+            spill.close()
+
+    def finish(self) -> list[Path]:
+        import pyarrow as pa
+
+        self.close()
+        files: list[Path] = []
+        for topic in self.order:
+            if topic in self.blocks:
+                files += self.blocks[topic][0].paths
+                continue
+            spill, types = self.spills[topic]
+            schema = pa.schema([pa.field(k, _arrow_type(seen)) for k, seen in types.items()])
+            as_text = [k for k, seen in types.items() if _arrow_type(seen) == pa.string() and seen - {str, type(None)}]
+            table = _TableOut(_stem(topic), schema, self.csv_dir, self.parquet_dir, self.pool)
+            try:
+                with open(spill.name, "rb") as lines:
+                    batch: list[dict[str, Any]] = []
+                    for line in lines:
+                        row = json.loads(line)
+                        for k in as_text:
+                            if row.get(k) is not None and not isinstance(row[k], str):
+                                row[k] = json.dumps(row[k])
+                        batch.append(row)
+                        if len(batch) == EXPORT_ROWS:
+                            table.add(pa.Table.from_pylist(batch, schema=schema))
+                            batch = []
+                    if batch:
+                        table.add(pa.Table.from_pylist(batch, schema=schema))
+            finally:
+                table.close()
+            files += table.paths
+        return files
+
+
+def _sizes(dtype: Any) -> str:
+    return f"{dtype['inputs'].shape[1]}, {dtype['outputs'].shape[0]}, {dtype['observe'].shape[0]}"
+
+
+def _stem(topic: str) -> str:
+    return "_".join(topic.split("/")[2:])
+
+
+def export(path: str | Path, csv_dir: str | Path | None = None, parquet_dir: str | Path | None = None,
+           progress: Callable[[int, int], None] | None = None) -> list[Path]:
+    """One table per channel, written as the messages are read, in memory bounded whatever the
+    file's size. A ``results`` channel gives one row per record, columns named after the record's
+    fields, the participant's ports and observed columns (from its ``announce``, with units);
+    every other channel one row per message, columns named after the schema's fields (arrays
+    spread, units). ``progress(done, total)``: messages read of the summary's count, or bytes."""
+    import tempfile
+
+    src = Path(path)
+    outs = [Path(d) for d in (csv_dir, parquet_dir) if d is not None]
+    for d in outs:
+        d.mkdir(parents=True, exist_ok=True)
+    total = _message_count(src)
+    size = src.stat().st_size
+    with tempfile.TemporaryDirectory(dir=outs[0], prefix=".export-") as tmp, open(src, "rb") as fh, \
+            ThreadPoolExecutor(max(2, min(4, os.cpu_count() or 1))) as pool:
+        out = _Exporter(src, None if csv_dir is None else Path(csv_dir), None if parquet_dir is None else Path(parquet_dir),
+                        Path(tmp), pool)
+        try:
+            for n, (_schema, channel, message) in enumerate(_read_messages(fh), 1):
+                if progress is not None:  # it draws a few times a second at most
+                    if total:
+                        progress(n, total)
+                    else:
+                        progress(fh.tell(), size)
+                kind = message_kind(channel.topic)
+                if kind is None:  # not a cosim channel: McapLog never writes one
+                    continue
+                participant = channel.topic.split("/")[2]
+                if kind == "results":
+                    out.results(channel.topic, participant, message)
+                else:
+                    out.other(channel.topic, participant, message)
+        finally:
+            out.close()
+        return out.finish()
+
+
+def export_csv(path: str | Path, out_dir: str | Path, parquet: bool = False) -> list[Path]:
+    """One CSV (or Parquet) table per channel (:func:`export`)."""
+    return export(path, None if parquet else out_dir, out_dir if parquet else None)
+
+
+def _message_count(path: str | Path) -> int:
+    """The message count in the summary of an indexed file, 0 if it has none."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception:  # noqa: BLE001 (no readable summary: a killed recorder's file)
+        return 0
+    return summary.statistics.message_count if summary is not None and summary.statistics is not None else 0
 
 
 def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
             factories: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run one subsystem fresh against the other's recorded outputs: the recorded init and step
-    commands (inputs, save/restore flags, in order) go to a new model built from the recorded
-    scenario (plus ``overrides``); its outputs are compared with the recorded results.
+    """Run one subsystem fresh against the other's recorded outputs: each of its recorded step
+    records, in order, gives its inputs (the polynomial it used), save/restore flags and micro
+    steps to a new model built from the recorded scenario (plus ``overrides``); the new model's
+    outputs are compared with the record's.
 
-    Returns per-command differences and a summary; identical models give identical bits."""
+    Returns per-record differences and a summary; identical models give identical bits."""
     import numpy as np
 
-    from cosim import codec
+    from cosim import codec, records
     from cosim.scenario import Scenario, validate
 
     init = None
-    commands: list[Any] = []
-    recorded: dict[int, Any] = {}
-    for _schema, channel, message in read_messages(path):
-        parts = channel.topic.split("/")
-        if len(parts) != 4 or parts[2] != role:
-            continue
-        try:
-            if parts[3] == "init" and init is None:
-                init = codec.decode("init", message.data)
-            elif parts[3] == "step":
-                commands.append(codec.decode("step", message.data))
-            elif parts[3] == "result":
-                res = codec.decode("result", message.data)
-                recorded[res.seq] = res
-        except codec.DecodeError:
-            continue
+    model = None
+    seq: list[np.ndarray] = []
+    step: list[np.ndarray] = []
+    iteration: list[np.ndarray] = []
+    t: list[np.ndarray] = []
+    identical: list[np.ndarray] = []
+    diff: list[np.ndarray] = []
+    try:
+        for _schema, channel, message in read_messages(path):
+            parts = channel.topic.split("/")
+            if len(parts) != 4 or parts[2] != role or parts[3] not in ("init", "results"):
+                continue
+            if parts[3] == "init":
+                if init is None:
+                    with contextlib.suppress(codec.DecodeError):
+                        init = codec.decode("init", message.data)
+                continue
+            try:
+                msg = codec.decode("results", message.data)
+                rec = records.unpack(msg)
+            except (codec.DecodeError, records.RecordError) as exc:
+                raise RecordingError(f"{path}: {channel.topic} message {message.sequence}: {exc}") from None
+            if init is None:
+                break  # reported below
+            if msg.instance != init.instance:  # a process the master did not pick
+                continue
+            if model is None:
+                if rec.dtype["inputs"].shape[1] == 0:
+                    raise RecordingError(f"{path}: the {role} records hold no inputs (n_inputs = 0), expected a "
+                                         "co-simulation's records")
+                sc = Scenario(validate(init.scenario, "recording"), source=str(path))
+                if overrides:
+                    sc = sc.with_overrides(overrides)
+                if factories is None:
+                    from master_node.harness import load_participant
+
+                    model = load_participant(role, sc)
+                else:
+                    model = factories[role](sc)
+                model.initial_outputs(None if init.u0 is None else np.asarray(init.u0, dtype=np.float64))
+            same = np.zeros(len(rec), bool)
+            worst = np.zeros(len(rec))
+            for i, r in enumerate(rec):
+                if r["flags"] & records.RESTORE:
+                    model.restore()
+                if r["flags"] & records.SAVE:
+                    model.save()
+                try:
+                    y = np.asarray(model.step(int(r["micro_index"]), int(r["n_micro"]), records.coefficients(r)),
+                                   dtype=np.float64)
+                except (RuntimeError, ValueError) as exc:
+                    raise RecordingError(f"{path}: {channel.topic} record seq {r['seq']} (step {r['step']}, iteration "
+                                         f"{r['iteration']}): the {role} model refused it ({exc})") from None
+                same[i] = y.tobytes() == r["outputs"].tobytes()  # bit for bit, NaN included
+                worst[i] = float(np.abs(y - r["outputs"]).max()) if y.size else 0.0
+            seq.append(rec["seq"].copy())
+            step.append(rec["step"].copy())
+            iteration.append(rec["iteration"].copy())
+            t.append(rec["t"].copy())
+            identical.append(same)
+            diff.append(worst)
+    finally:
+        if model is not None:
+            model.close()
     if init is None:
         raise RecordingError(f"{path}: no init message for {role!r}; recorded participants are the ones to redrive")
-    sc = Scenario(validate(init.scenario, "recording"), source=str(path))
-    if overrides:
-        sc = sc.with_overrides(overrides)
-    if factories is None:
-        from master_node.harness import load_participant
-
-        model = load_participant(role, sc)
-    else:
-        model = factories[role](sc)
-    model.initial_outputs(None if init.u0 is None else np.asarray(init.u0, dtype=np.float64))
-    rows = []
-    for cmd in commands:
-        if cmd.restore:
-            model.restore()
-        if cmd.save:
-            model.save()
-        y = model.step(cmd.micro_index, cmd.n_micro, np.asarray(cmd.inputs, dtype=np.float64))
-        ref = recorded.get(cmd.seq)
-        if ref is None:
-            continue
-        diff = np.abs(y - np.asarray(ref.outputs, dtype=np.float64))
-        rows.append({"seq": cmd.seq, "step": cmd.step, "iteration": cmd.iteration, "t_s": ref.t,
-                     "identical": bool(np.array_equal(y, np.asarray(ref.outputs, dtype=np.float64))),
-                     "max_abs_diff": float(diff.max()) if diff.size else 0.0})
-    model.close()
-    return {"role": role, "overrides": list(overrides or []), "commands": len(commands), "compared": len(rows),
-            "identical": sum(r["identical"] for r in rows),
-            "max_abs_diff": max((r["max_abs_diff"] for r in rows), default=0.0), "per_command": rows}
+    cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in
+           (("seq", seq), ("step", step), ("iteration", iteration), ("t", t), ("identical", identical),
+            ("diff", diff))}
+    rows = [{"seq": int(a), "step": int(b), "iteration": int(c), "t_s": float(d), "identical": bool(e),
+             "max_abs_diff": float(f)} for a, b, c, d, e, f in
+            zip(cat["seq"], cat["step"], cat["iteration"], cat["t"], cat["identical"], cat["diff"], strict=True)]
+    n = len(rows)
+    return {"role": role, "overrides": list(overrides or []), "commands": n, "compared": n,
+            "identical": int(cat["identical"].sum()), "max_abs_diff": float(cat["diff"].max()) if n else 0.0,
+            "per_command": rows}

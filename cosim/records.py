@@ -44,7 +44,7 @@ class RecordBuffer:
         self.batch = batch
         dtype = record_dtype(n_inputs, n_outputs, n_observe)
         self.rows = np.zeros(batch + 16, dtype)
-        self._bytes = memoryview(self.rows.view(np.uint8).reshape(-1))
+        self._bytes = self.rows.view(np.uint8).reshape(-1).data
         self._size = dtype.itemsize
         self._in_bytes = MAX_INPUT_ROWS * n_inputs * 8
         self._out_bytes, self._obs_bytes = n_outputs * 8, n_observe * 8
@@ -74,7 +74,7 @@ class RecordBuffer:
 
     def _grow(self) -> None:
         self.rows = np.concatenate([self.rows, np.zeros_like(self.rows)])
-        self._bytes = memoryview(self.rows.view(np.uint8).reshape(-1))
+        self._bytes = self.rows.view(np.uint8).reshape(-1).data
 
     def full(self) -> bool:
         return self.n >= self.batch

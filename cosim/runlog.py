@@ -1,14 +1,14 @@
 """Time series in MCAP: what ``cosim mono`` writes, and what ``cosim compare`` reads back from any
 recording (mono or co-simulation) as the rows of ``timeseries.npy``.
 
-A co-simulation's rows are in its ``result`` messages: each participant's ``observe`` values (the
-columns its ``announce`` lists) at the end of every macro step, the last iteration of a step being
-the accepted one, and its ``ready`` values at t = 0. ``cosim mono`` writes the same channels with
-the same meaning: ``announce`` and ``ready`` of a robot and a workpiece, then one ``result`` of each
-per micro step (outputs, observed columns, interface work) and ``stop``. It has no ``step``
-channel, because nothing commands a monolithic step. Its log and publish times are the wall clock
-at the start of the run plus the simulated time, so a viewer's timeline plays the run in simulated
-time.
+A co-simulation's rows are in its ``results`` blocks (``cosim.records``): each participant's
+``observe`` values (the columns its ``announce`` lists) at the end of every macro step, the last
+record of a step being the accepted iteration, and its ``ready`` values at t = 0. ``cosim mono``
+writes the same channels with the same meaning: ``announce`` and ``ready`` of a robot and a
+workpiece, then ``results`` blocks of each (one record per micro step: outputs, observed columns,
+interface work; no inputs, since nothing commands a monolithic step) and ``stop``. Its log and
+publish times are the wall clock at the start of the run plus the simulated time (of a block's
+last record), so a viewer's timeline plays the run in simulated time.
 """
 
 from __future__ import annotations
@@ -22,19 +22,20 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-import msgspec
 import numpy as np
+from mcap.reader import make_reader
 from mcap.records import Metadata
 from mcap.stream_reader import StreamReader
 
 import schemas
-from cosim import __version__, codec
-from cosim.participant import Participant
+from cosim import __version__, codec, records
+from cosim.participant import Participant, port_size
 from cosim.recording import McapLog, RecordingError, check_recording, read_messages
 from cosim.timeseries import DTYPE, INDEX, NAMES
-from schemas.messages import Announce, Message, Ready, Result, Stop
+from schemas.messages import Announce, Message, Ready, Stop
 
 FILENAME = "run.mcap"
+BLOCK = 4096  # micro steps per results message: about 1 MB of JSON per participant
 
 
 def _idx(names: tuple[str, ...]) -> np.ndarray:
@@ -48,17 +49,19 @@ _F = _idx(("f_x_N", "f_y_N", "f_z_N"))
 
 
 class MonoRecording:
-    """``cosim mono``'s MCAP: rows in, ``result`` messages out, written by a thread so that the
+    """``cosim mono``'s MCAP: rows in, ``results`` blocks out, written by a thread so that the
     kernel (which releases the GIL) computes the next block meanwhile."""
 
     def __init__(self, path: Path, run: str, scenario: dict[str, Any], scenario_file: Path | None,
-                 micro_step: float, templates: dict[str, type[Participant]]) -> None:
+                 micro_step: float, templates: dict[str, type[Participant]], block: int = BLOCK) -> None:
         """``templates``: the robot and workpiece participant classes, whose ports and observed
         columns the recording announces, as a co-simulation's participants do."""
         self.log = McapLog(path, run)
         self.templates = templates
-        self._robot = _idx(templates["robot"].columns)
-        self._workpiece = _idx(templates["workpiece"].columns)
+        self.block = block
+        self._columns = {name: _idx(cls.columns) for name, cls in templates.items()}
+        self._dtypes = {name: records.record_dtype(0, port_size(cls.outputs), len(cls.columns))
+                        for name, cls in templates.items()}
         self.run = run
         self.dt = micro_step
         self.log.metadata("cosim", {"version": __version__, "run": run, "kind": "monolithic",
@@ -68,7 +71,6 @@ class MonoRecording:
             self.log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())
         self.start_ns = time.time_ns()
         self.step = 0
-        self.seq = 0
         self._prev: np.ndarray | None = None
         self._queue: queue.Queue[np.ndarray | None] = queue.Queue(maxsize=8)
         self._error: BaseException | None = None
@@ -86,35 +88,36 @@ class MonoRecording:
             self._put(name, Announce(run=self.run, name=name, role=name, instance="mono", pid=pid, host=host,
                                      inputs=codec.ports(cls.inputs), outputs=codec.ports(cls.outputs),
                                      columns=list(cls.columns), capabilities=["monolithic"]), 0.0)
-        robot_out, wp_out = self._outputs(row[None, :])
-        self._put("robot", Ready(run=self.run, name="robot", instance="mono", outputs=robot_out[0].tolist(),
-                                 observe=row[self._robot].tolist()), 0.0)
-        self._put("workpiece", Ready(run=self.run, name="workpiece", instance="mono", outputs=wp_out[0].tolist(),
-                                     observe=row[self._workpiece].tolist()), 0.0)
+        outputs = self._outputs(row[None, :])
+        for name in self.templates:
+            self._put(name, Ready(run=self.run, name=name, instance="mono", outputs=outputs[name][0].tolist(),
+                                  observe=row[self._columns[name]].tolist()), 0.0)
 
     @staticmethod
-    def _outputs(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        x_r = rows[:, _X_R] + rows[:, _BASE]
-        return np.hstack([x_r, rows[:, _V_R]]), rows[:, _F]
+    def _outputs(rows: np.ndarray) -> dict[str, np.ndarray]:
+        return {"robot": np.hstack([rows[:, _X_R] + rows[:, _BASE], rows[:, _V_R]]), "workpiece": rows[:, _F]}
 
     def _block(self, rows: np.ndarray) -> None:
         prev = self._prev if self._prev is not None else rows[:1]
         both = np.vstack([prev[-1:], rows])
         power = (both[:, _F] * both[:, _V_R]).sum(axis=1)
         work = 0.5 * (power[:-1] + power[1:]) * self.dt  # the robot participant's trapezoid, per micro step
-        robot_out, wp_out = self._outputs(rows)
-        robot_obs, wp_obs = rows[:, self._robot].tolist(), rows[:, self._workpiece].tolist()
-        robot_out_l, wp_out_l, ts, works = robot_out.tolist(), wp_out.tolist(), rows[:, 0].tolist(), work.tolist()
-        for i, t in enumerate(ts):
-            self.step += 1
-            self.seq += 1
-            w = works[i]
-            self._put("robot", Result(run=self.run, name="robot", instance="mono", seq=self.seq, step=self.step - 1,
-                                      iteration=0, t=t, outputs=robot_out_l[i], work=w, observe=robot_obs[i],
-                                      compute_s=0.0), t)
-            self._put("workpiece", Result(run=self.run, name="workpiece", instance="mono", seq=self.seq,
-                                          step=self.step - 1, iteration=0, t=t, outputs=wp_out_l[i], work=w,
-                                          observe=wp_obs[i], compute_s=0.0), t)
+        outputs = self._outputs(rows)
+        steps = np.arange(self.step, self.step + len(rows))
+        for lo in range(0, len(rows), self.block):
+            hi = min(lo + self.block, len(rows))
+            t_end = float(rows[hi - 1, 0])
+            for name in self.templates:
+                rec = np.zeros(hi - lo, self._dtypes[name])
+                rec["seq"] = steps[lo:hi] + 1
+                rec["step"] = rec["micro_index"] = steps[lo:hi]
+                rec["n_micro"] = 1
+                rec["t"] = rows[lo:hi, 0]
+                rec["work"] = work[lo:hi]
+                rec["outputs"] = outputs[name][lo:hi]
+                rec["observe"] = rows[lo:hi, self._columns[name]]
+                self._put(name, records.pack(self.run, name, "mono", rec), t_end)
+        self.step += len(rows)
         self._prev = rows[-1:]
         self.log.flush()
 
@@ -154,11 +157,20 @@ class MonoRecording:
 
 def _metadata(path: Path) -> dict[str, dict[str, str]]:
     out: dict[str, dict[str, str]] = {}
+    try:  # an indexed file: the summary points at its metadata records
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            if reader.get_summary() is not None:
+                for rec in reader.iter_metadata():
+                    out[rec.name] = dict(rec.metadata)
+                return out
+    except Exception:  # noqa: BLE001 (no usable summary, e.g. a killed recorder's file: scan it)
+        out.clear()
     with open(path, "rb") as fh:
         try:
-            for rec in StreamReader(fh, emit_chunks=False).records:
-                if isinstance(rec, Metadata):
-                    out[rec.name] = dict(rec.metadata)
+            for item in StreamReader(fh, emit_chunks=True).records:
+                if isinstance(item, Metadata):
+                    out[item.name] = dict(item.metadata)
         except Exception:  # noqa: BLE001 (a truncated tail: keep what was read)
             pass
     return out
@@ -177,8 +189,54 @@ def load_series(path: str | Path) -> np.ndarray:
     return read_series(p)[0]
 
 
+class _Table:
+    """The rows of a time series being rebuilt, indexed by step (row = step + 1), grown as records
+    of later steps come; per participant which steps it has and its work and iterations there."""
+
+    def __init__(self, capacity: int, names: tuple[str, ...]) -> None:
+        self.rows = np.zeros((capacity + 1, len(NAMES)))
+        self.seen = {name: np.zeros(capacity, bool) for name in names}
+        self.work = {name: np.zeros(capacity) for name in names}
+        self.iterations = {name: np.zeros(capacity, np.int64) for name in names}
+
+    def _grow(self, steps: int) -> None:
+        cap = max(steps, len(self.rows) * 3 // 2)
+        rows = np.zeros((cap + 1, len(NAMES)))
+        rows[:len(self.rows)] = self.rows
+        self.rows = rows
+        for per in (self.seen, self.work, self.iterations):
+            for name, old in per.items():
+                new = np.zeros(cap, old.dtype)
+                new[:len(old)] = old
+                per[name] = new
+
+    def add(self, name: str, cols: np.ndarray, rec: np.ndarray) -> None:
+        """``rec``: records in file order; of several with one step, the last is the accepted one."""
+        rev = rec["step"][::-1]
+        steps, first_in_rev = np.unique(rev, return_index=True)
+        last = rec[len(rec) - 1 - first_in_rev]
+        if steps[-1] + 1 > len(self.rows) - 1:
+            self._grow(int(steps[-1]) + 1)
+        self.rows[(steps + 1)[:, None], cols] = last["observe"]
+        if name == "robot":
+            self.rows[steps + 1, 0] = last["t"]
+        self.seen[name][steps] = True
+        self.work[name][steps] = last["work"]
+        self.iterations[name][steps] = last["iteration"] + 1
+
+
+def _expected_steps(scenario: dict[str, Any], monolithic: bool) -> int:
+    try:
+        sc = scenario["scenario"]
+        step = sc["micro_step_s"] if monolithic else scenario["cosim"]["macro_step_s"]
+        return max(int(round(float(sc["duration_s"]) / float(step))), 1)
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return 1024
+
+
 def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str, Any]]:
-    """Time series, summary and scenario of a recording, mono or co-simulation.
+    """Time series, summary and scenario of a recording, mono or co-simulation, in one pass over
+    its messages, memory bounded by the series itself.
 
     The summary holds what ``cosim compare`` needs (macro step, scheme, mean iterations, energy
     residual from the participants' interface work); a mono recording adds its own."""
@@ -188,52 +246,60 @@ def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str,
     if "scenario" not in meta:
         raise RecordingError(f"{p}: no scenario metadata (expected a recording written by cosim {__version__})")
     scenario = json.loads(meta["scenario"]["scenario"])
+    monolithic = meta.get("cosim", {}).get("kind") == "monolithic"
+    expected = _expected_steps(scenario, monolithic)
+    names = ("robot", "workpiece")
+    table = _Table(expected, names)
     columns: dict[str, np.ndarray] = {}
     initial: dict[str, list[float]] = {}
-    last: dict[str, dict[int, Result]] = {"robot": {}, "workpiece": {}}
-    decoder = msgspec.json.Decoder(Result)
     for _schema, channel, msg in read_messages(p):
         parts = channel.topic.split("/")
-        if len(parts) != 4 or parts[1] != run or parts[2] not in last:
+        if len(parts) != 4 or parts[1] != run or parts[2] not in names:
             continue
         name, kind = parts[2], parts[3]
-        if kind == "result":
-            res = decoder.decode(msg.data)
-            last[name][res.step] = res  # in file order: the last iteration of a step wins
-        elif kind == "announce":
-            ann = codec.decode("announce", msg.data, run)
-            columns.setdefault(name, _idx(tuple(ann.columns)))
-        elif kind == "ready":
-            initial.setdefault(name, codec.decode("ready", msg.data, run).observe)
-    if set(columns) != {"robot", "workpiece"} or set(initial) != {"robot", "workpiece"}:
+        try:
+            if kind == "results":
+                if name not in columns:
+                    continue  # without its announce the columns are unknown: reported below
+                rec = records.unpack(codec.decode("results", msg.data, run))
+                if rec.dtype["observe"].shape != (len(columns[name]),):
+                    raise RecordingError(f"{p}: {channel.topic} message {msg.sequence}: n_observe = "
+                                         f"{rec.dtype['observe'].shape[0]}, expected {len(columns[name])} (the "
+                                         f"announced columns)")
+                if len(rec):
+                    top = int(rec["step"].max())
+                    if rec["step"].min() < 0 or top > 4 * expected + 1_000_000:
+                        raise RecordingError(f"{p}: {channel.topic} message {msg.sequence}: step = {top}, expected "
+                                             f"0 .. {expected} (the scenario's steps)")
+                    table.add(name, columns[name], rec)
+            elif kind == "announce":
+                ann = codec.decode("announce", msg.data, run)
+                columns.setdefault(name, _idx(tuple(ann.columns)))
+            elif kind == "ready":
+                initial.setdefault(name, codec.decode("ready", msg.data, run).observe)
+        except (codec.DecodeError, records.RecordError, KeyError) as exc:
+            raise RecordingError(f"{p}: {channel.topic} message {msg.sequence}: {exc}") from None
+    if set(columns) != set(names) or set(initial) != set(names):
         raise RecordingError(f"{p}: no announce and ready of both robot and workpiece in run {run!r}")
-    steps = min(len(last["robot"]), len(last["workpiece"]))
-    for name in last:
-        if sorted(last[name])[:steps] != list(range(steps)):
+    steps = min(int(table.seen[name].sum()) for name in names)
+    for name in names:
+        if not table.seen[name][:steps].all():
             raise RecordingError(f"{p}: the {name} results of run {run!r} are not contiguous from step 0")
-    table = np.zeros((steps + 1, len(NAMES)))
-    work = {name: 0.0 for name in last}
-    iterations = np.zeros(steps)
-    for name, cols in columns.items():
-        table[0, cols] = initial[name]
-        for n in range(steps):
-            res = last[name][n]
-            table[n + 1, cols] = res.observe
-            work[name] += res.work
-            iterations[n] = max(iterations[n], res.iteration + 1)
-        if name == "robot":
-            # the harness's own time: micro step index times the micro step, not t + h summed
-            dt = float(scenario["scenario"]["micro_step_s"])
-            table[1:, 0] = [round(last[name][n].t / dt) * dt for n in range(steps)]
-    series = np.empty(steps + 1, dtype=DTYPE)
-    for i, col in enumerate(NAMES):
-        series[col] = table[:, i]
+    rows = table.rows[:steps + 1]
+    for name in names:
+        rows[0, columns[name]] = initial[name]
+    # the harness's own time: micro step index times the micro step, not t + h summed
+    dt = float(scenario["scenario"]["micro_step_s"])
+    rows[1:, 0] = np.round(rows[1:, 0] / dt) * dt
+    series = np.ascontiguousarray(rows).view(DTYPE).reshape(-1)
+    work = {name: float(table.work[name][:steps].sum()) for name in names}
+    iterations = np.maximum(table.iterations["robot"][:steps], table.iterations["workpiece"][:steps])
     cs = scenario.get("cosim", {})
     summary: dict[str, Any] = {"kind": "recording", "run": run, "rows": steps + 1,
-                               "macro_step_s": float(table[1, 0] - table[0, 0]) if steps else cs.get("macro_step_s"),
+                               "macro_step_s": float(rows[1, 0] - rows[0, 0]) if steps else cs.get("macro_step_s"),
                                "scheme": cs.get("scheme"), "mean_iterations": float(iterations.mean()) if steps else 0.0,
                                "energy_residual_J": work["robot"] - work["workpiece"]}
-    if meta.get("cosim", {}).get("kind") == "monolithic":
+    if monolithic:
         summary["scheme"] = None
     if "summary" in meta:
         summary.update(json.loads(meta["summary"]["summary"]))

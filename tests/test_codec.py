@@ -7,27 +7,70 @@ import json
 from pathlib import Path
 
 import jsonschema
+import msgspec
 import numpy as np
 import pytest
 
 import schemas
-from cosim import codec
-from schemas.messages import Announce, Bye, Error, Init, Port, Ready, Result, Stats, Step, Stop
+from cosim import codec, records
+from schemas.messages import (
+    Announce,
+    Bye,
+    Error,
+    Grant,
+    Init,
+    Output,
+    Peer,
+    Port,
+    Ready,
+    Start,
+    Stats,
+    Stop,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def sample_records(n: int, n_inputs: int = 3, n_outputs: int = 6, n_observe: int = 9) -> np.ndarray:
+    """Records with every field set, floats that need all 64 bits (and a NaN, an infinity, -0.0)."""
+    rng = np.random.default_rng(11)
+    rows = np.zeros(n, records.record_dtype(n_inputs, n_outputs, n_observe))
+    rows["seq"] = np.arange(1, n + 1)
+    rows["step"] = np.arange(n) // 2
+    rows["iteration"] = np.arange(n) % 2
+    rows["flags"] = np.where(rows["iteration"] == 0, records.SAVE, records.RESTORE)
+    rows["micro_index"] = rows["step"] * 10
+    rows["n_micro"] = 10
+    rows["input_rows"] = 2
+    rows["t"] = (rows["step"] + 1) * 1e-4
+    rows["work"] = rng.standard_normal(n) * 1e-9
+    rows["compute_s"] = rng.random(n) * 1e-5
+    rows["inputs"][:, :2] = rng.standard_normal((n, 2, n_inputs))
+    rows["outputs"] = rng.standard_normal((n, n_outputs)) / 3
+    rows["observe"] = rng.standard_normal((n, n_observe)) * 1e-7
+    if n:
+        rows["observe"][0, :3] = (np.nan, np.inf, -0.0)
+    return rows
+
 
 SAMPLES = [
     Announce(run="r", name="robot", role="robot", instance="i", pid=1, host="h", inputs=[Port("force", "N", 3)],
              outputs=[Port("position", "m", 3)], columns=["q1_m"], capabilities=["save-restore"]),
     Init(run="r", name="robot", instance="i", scenario={"scenario": {"name": "x"}}, u0=None),
     Ready(run="r", name="robot", instance="i", outputs=[1.0, 2.0], observe=[0.5]),
-    Step(run="r", name="robot", instance="i", seq=3, step=2, iteration=1, micro_index=20, n_micro=10, t=2e-4, h=1e-4,
-         save=False, restore=True, inputs=np.arange(6.0).reshape(2, 3).tolist()),
-    Result(run="r", name="robot", instance="i", seq=3, step=2, iteration=1, t=3e-4, outputs=[0.1, 0.2, 0.3],
-           work=1e-9, observe=[1.0], compute_s=1e-5),
+    Start(run="r", name="robot", instance="i", grant=64, batch=32, step_timeout_s=1.0, participants=[
+        Peer(name="robot", instance="i", inputs=[Port("force", "N", 3)], outputs=[Port("position", "m", 3)],
+             y0=[1.0, 2.0, 3.0]),
+        Peer(name="workpiece", instance="j", inputs=[Port("position", "m", 3)], outputs=[Port("force", "N", 3)],
+             y0=[0.0, -0.0, 1e-300])]),
+    Grant(run="r", upto=128),
+    Output(run="r", name="workpiece", instance="j", step=7, iteration=2, outputs=[0.1 + 0.2, -1e-300, 5e-324]),
+    records.pack("r", "robot", "i", sample_records(5)),
+    records.pack("r", "robot", "mono", sample_records(0, 0, 6, 9)),
     Stop(run="r", status="ok", reason="done"),
     Bye(run="r", name="robot", instance="i", stats=Stats(steps=1, commands=2, restores=1, rejected=0, compute_s=0.1)),
     Error(run="r", name="robot", instance="i", step=None, message="boom"),
+    Error(run="r", name="robot", instance="i", step=3, message="no output", blame="workpiece"),
 ]
 
 
@@ -37,7 +80,7 @@ def test_committed_schemas_are_generated_from_the_message_classes() -> None:
             f"run python -m schemas to regenerate {name}.schema.json"
 
 
-@pytest.mark.parametrize("msg", SAMPLES, ids=[type(m).__name__ for m in SAMPLES])
+@pytest.mark.parametrize("msg", SAMPLES, ids=[f"{type(m).__name__}{i}" for i, m in enumerate(SAMPLES)])
 def test_every_message_round_trips_and_matches_its_schema(msg: object) -> None:
     kind = type(msg).__struct_config__.tag  # type: ignore[attr-defined]
     payload = codec.encode(msg)  # type: ignore[arg-type]
@@ -49,10 +92,10 @@ def test_every_message_round_trips_and_matches_its_schema(msg: object) -> None:
     (b"\x00garbage", "malformed"),
     (b'{"type":"stop","sche', "malformed"),
     (b'{"type":"step"}', "Invalid value 'step'"),
-    (b'{"type":"stop","schema_version":1,"run":"r","status":"maybe","reason":""}', "status"),
-    (b'{"type":"stop","schema_version":2,"run":"r","status":"ok","reason":""}', "schema_version"),
-    (b'{"type":"stop","schema_version":1,"run":"r","status":"ok","reason":"","extra":1}', "extra"),
-    (b'{"type":"result","schema_version":1,"run":"r","status":"ok","reason":""}', "result"),
+    (b'{"type":"stop","schema_version":2,"run":"r","status":"maybe","reason":""}', "status"),
+    (b'{"type":"stop","schema_version":1,"run":"r","status":"ok","reason":""}', "schema_version"),
+    (b'{"type":"stop","schema_version":2,"run":"r","status":"ok","reason":"","extra":1}', "extra"),
+    (b'{"type":"result","schema_version":2,"run":"r","status":"ok","reason":""}', "result"),
 ])
 def test_bad_payloads_are_rejected_with_a_reason(payload: bytes, reason: str) -> None:
     with pytest.raises(codec.DecodeError, match=reason):
@@ -62,3 +105,36 @@ def test_bad_payloads_are_rejected_with_a_reason(payload: bytes, reason: str) ->
 def test_a_message_for_another_run_is_rejected() -> None:
     with pytest.raises(codec.DecodeError, match="for run 'other'"):
         codec.decode("stop", codec.encode(Stop(run="other", status="ok", reason="")), "r")
+
+
+def test_records_pack_and_unpack_bit_for_bit() -> None:
+    rows = sample_records(37)
+    msg = records.pack("r", "robot", "i", rows)
+    assert (msg.n_inputs, msg.n_outputs, msg.n_observe, msg.count) == (3, 6, 9, 37)
+    back = records.unpack(codec.decode("results", codec.encode(msg), "r"))  # through the wire's JSON
+    assert back.dtype == rows.dtype and back.tobytes() == rows.tobytes()
+    assert np.array_equal(records.coefficients(back[3]), rows["inputs"][3, :2])
+    # the buffer a participant fills in place gives the same bytes
+    buf = records.RecordBuffer("r", "robot", "i", 3, 6, 9, 40)
+    for row in rows:
+        record = buf.append()
+        for field in rows.dtype.names:
+            record[field] = row[field]
+    assert not buf.full() and len(buf) == 37
+    taken = buf.take()
+    assert taken == msg and len(buf) == 0
+
+
+@pytest.mark.parametrize(("change", "reason"), [
+    ({"count": 6}, "bytes for 6 records"),
+    ({"count": 4}, "bytes for 4 records"),
+    ({"n_observe": 8}, "bytes for 5 records"),
+    ({"data": b""}, "0 bytes for 5 records"),
+    ({"n_inputs": -1}, "n_inputs = -1, expected 0 .. 1000000"),
+    ({"count": 10**12}, "count = 1000000000000"),
+])
+def test_a_block_whose_bytes_do_not_match_its_declared_layout_is_refused(change: dict, reason: str) -> None:
+    good = records.pack("r", "robot", "i", sample_records(5))
+    bad = codec.decode("results", codec.encode(msgspec.structs.replace(good, **change)), "r")
+    with pytest.raises(records.RecordError, match=reason):
+        records.unpack(bad)

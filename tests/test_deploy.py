@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cosim import recording
+from cosim import codec, recording, records
 from cosim.transport import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -402,25 +402,29 @@ def test_router_loss_drill(fault: str, hosts: Hosts, warm: None, tmp_path: Path)
     assert elapsed < LEASE_S, f"the master took {elapsed:.2f} s to exit (lease {LEASE_S:g} s)"
     error = [line for line in log.splitlines() if line.startswith("error: ")][-1]
     if fault == "workpiece-hung":
-        assert error.startswith("error: workpiece did not answer step") and "lost" not in error, error
+        assert error.startswith("error: workpiece sent no output for step") and "lost" not in error, error
         return
     assert "lost robot, workpiece" in error and "step" in error, error
     # killed: its links close at once (and the master may notice before zenoh has dropped the router)
     assert "no Zenoh router or peer is connected" in error or "does not answer" in error, error
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "error" and "lost robot, workpiece" in summary["reason"]
-    # the recording up to the loss: a valid, finished MCAP file, every result in it readable
+    # the recording up to the loss: a valid, finished MCAP file, every record in it readable
     assert recording.check_recording(mcap) == run
     from mcap.reader import make_reader
 
     with open(mcap, "rb") as fh:
         assert make_reader(fh).get_summary() is not None  # footer and index written: finished
-    steps = [json.loads(m.data)["step"] for _s, ch, m in recording.read_messages(mcap) if ch.topic.endswith("/result")]
-    assert len(steps) > 100 and steps == sorted(steps)
+    steps: dict[str, list[int]] = {"robot": [], "workpiece": []}
+    for _s, ch, m in recording.read_messages(mcap):
+        if ch.topic.endswith("/results"):
+            steps[ch.topic.split("/")[2]] += records.unpack(codec.decode("results", m.data, run))["step"].tolist()
+    for got in steps.values():
+        assert len(got) > 100 and got == sorted(got)
     ts = np.load(out / "timeseries.npy")
     assert len(ts) > 100 and np.all(np.diff(ts["t_s"]) > 0)
-    print(f"{fault}: loss reported after {reported:.2f} s, master exit 1 after {elapsed:.2f} s, {len(steps)} results "
-          f"recorded; {error}")
+    print(f"{fault}: loss reported after {reported:.2f} s, master exit 1 after {elapsed:.2f} s, "
+          f"{sum(map(len, steps.values()))} step records recorded; {error}")
 
 
 # --- TLS on loopback ----------------------------------------------------------------------------------

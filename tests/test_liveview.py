@@ -1,5 +1,6 @@
-"""cosim mono's MCAP (the same channels as a co-simulation's), compare reading recordings, and the
-Rerun sinks: the view's values read back from the viewer's own files, on loopback only."""
+"""cosim mono's MCAP (the same channels and results blocks as a co-simulation's), reading
+recordings back (series, compare, the view's iterations), and the Rerun sinks: the view's values
+read back from the viewer's own files, on loopback only."""
 
 from __future__ import annotations
 
@@ -18,8 +19,10 @@ import jsonschema
 import numpy as np
 import psutil
 import pytest
+from driven_run import drive
 from mcap.reader import make_reader
 
+from cosim import codec, records
 from cosim.runlog import read_series
 from cosim.transport import free_port
 
@@ -75,6 +78,7 @@ def test_mono_records_the_channels_a_cosimulation_records(mono: Path) -> None:
     npy = np.load(mono / "timeseries.npy")
     steps = len(npy) - 1
     counts: Counter[str] = Counter()
+    per_record: Counter[str] = Counter()
     validators: dict[int, jsonschema.Draft202012Validator] = {}
     with open(mono / "run.mcap", "rb") as fh:
         reader = make_reader(fh)
@@ -83,19 +87,47 @@ def test_mono_records_the_channels_a_cosimulation_records(mono: Path) -> None:
             assert schema is not None and schema.encoding == "jsonschema" and channel.message_encoding == "json"
             if schema.id not in validators:
                 validators[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
-            if counts[channel.topic] < 200 or message.sequence == steps:  # the schema check is slow in Python
-                validators[schema.id].validate(json.loads(message.data))
+            validators[schema.id].validate(json.loads(message.data))
             counts[channel.topic] += 1
+            if channel.topic.endswith("/results"):
+                block = records.unpack(codec.decode("results", message.data, "ref"))
+                assert block.dtype["inputs"].shape == (3, 0) and len(block) <= 4096
+                assert np.array_equal(block["step"], np.arange(per_record[channel.topic], per_record[channel.topic]
+                                                               + len(block)))
+                assert (block["iteration"] == 0).all() and (block["n_micro"] == 1).all()
+                per_record[channel.topic] += len(block)
     assert meta["cosim"]["kind"] == "monolithic" and meta["cosim"]["run"] == "ref"
     assert json.loads(meta["summary"]["summary"])["rows"] == steps + 1
+    blocks = 2 * (steps // 8192) + -(-(steps % 8192) // 4096)  # the kernel's chunks of 8192 rows, in two
     assert counts == Counter({"cosim/ref/robot/announce": 1, "cosim/ref/workpiece/announce": 1,
                               "cosim/ref/robot/ready": 1, "cosim/ref/workpiece/ready": 1,
-                              "cosim/ref/robot/result": steps, "cosim/ref/workpiece/result": steps,
+                              "cosim/ref/robot/results": blocks, "cosim/ref/workpiece/results": blocks,
                               "cosim/ref/master/stop": 1})
+    assert per_record == Counter({"cosim/ref/robot/results": steps, "cosim/ref/workpiece/results": steps})
     # the recording holds the time series, bit for bit
     series, summary, scenario = read_series(mono / "run.mcap")
-    assert series.dtype == npy.dtype and all(np.array_equal(series[n], npy[n]) for n in npy.dtype.names)
+    assert series.dtype == npy.dtype and series.tobytes() == npy.tobytes()
     assert summary["energy_residual_J"] == 0.0 and scenario["scenario"]["duration_s"] == 0.2
+
+
+def test_a_cosimulation_recording_gives_its_series_and_its_iterations(tmp_path: Path) -> None:
+    """A co-simulation's records (driven by hand: tests/driven_run.py), iterations split across
+    blocks: the time series from the accepted records, the view's iterations and residual per
+    step from the successive records of each step."""
+    run = drive(tmp_path / "run.mcap", batch=50)
+    series, summary, _ = read_series(run.path)
+    assert series.tobytes() == run.series.tobytes()
+    assert summary["mean_iterations"] == run.iterations.mean() and summary["rows"] == len(run.series)
+    assert (series["fcut_x_N"] != 0).any()  # the tool cuts in it
+    rrd = tmp_path / "run.rrd"
+    proc = cosim("replay", str(run.path), "--rerun", "save", str(rrd))
+    assert f"{len(run.iterations)} macro steps" in proc.stdout
+    plots = rrd_scalars(rrd)
+    assert np.array_equal(plots["/coupling/iterations"][1], run.iterations)
+    assert np.array_equal(plots["/coupling/residual"][1], run.residual) and run.residual.max() > 0
+    for entity, col in (("/dofs/q1", "q1_m"), ("/dofs/q8", "q8_m"), ("/cutting_force/x", "fcut_x_N")):
+        assert np.array_equal(plots[entity][1], run.series[col][1:]), entity
+        assert np.allclose(plots[entity][0], run.series["t_s"][1:], rtol=0, atol=1e-9), entity
 
 
 def test_compare_reads_recordings_and_directories_alike(tmp_path: Path, mono: Path) -> None:

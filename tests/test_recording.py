@@ -1,5 +1,6 @@
 """MCAP recording of a distributed run: every message, decodable from the file alone, and a
-killed recorder's file recovered."""
+killed recorder's file recovered; the readers of recordings (export, redrive) on recordings of
+their own: mono's, and a co-simulation driven by hand (tests/driven_run.py)."""
 
 from __future__ import annotations
 
@@ -16,7 +17,10 @@ import jsonschema
 import numpy as np
 import psutil
 import pytest
+from driven_run import drive
 from mcap.reader import make_reader
+
+from cosim import codec, records
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ROOT / "scenarios" / "short.toml"
@@ -59,28 +63,34 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
             assert message.publish_time <= message.log_time + 10**9
     assert meta["cosim"]["run"] == run and meta["scenario"]["name"] == "short"
     assert [a.name for a in attachments] == ["short.toml"] and attachments[0].data == SHORT.read_bytes()
-    # the protocol's expectation, iterations included
+    # the protocol's expectation: every attempt at every step, iterations included, in results blocks
+    per_step: dict[str, Counter[int]] = {"robot": Counter(), "workpiece": Counter()}
+    with open(out / "run.mcap", "rb") as fh:
+        for _schema, channel, message in make_reader(fh).iter_messages(topics=[f"cosim/{run}/robot/results",
+                                                                                f"cosim/{run}/workpiece/results"]):
+            block = records.unpack(codec.decode("results", message.data, run))
+            per_step[channel.topic.split("/")[2]].update(block["step"].tolist())
     for name in ("robot", "workpiece"):
-        commands = summary["participants"][name]["bye"]["commands"]
-        assert commands > 2250  # iterations repeat steps
-        assert counts[f"{name}/step"] == commands and counts[f"{name}/result"] == commands
+        assert sorted(per_step[name]) == list(range(2250))
+        assert sum(per_step[name].values()) > 2250  # iterations repeat steps
         assert counts[f"{name}/init"] == counts[f"{name}/ready"] == counts[f"{name}/bye"] == 1
         assert counts[f"{name}/announce"] >= 1
     assert counts["master/stop"] == 1
     assert sum(counts.values()) == info.statistics.message_count
-    # export: one table per channel, columns named after the fields and ports, with units
+    # export: one table per channel, a row per record, columns named after the fields and ports, with units
     proc = subprocess.run([PY, "-m", "cosim.cli", "export", str(out / "run.mcap"), "--csv", str(tmp_path / "csv"),
                            "--parquet", str(tmp_path / "pq")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     import pyarrow.parquet as pq
 
-    table = pq.read_table(tmp_path / "pq" / "workpiece_result.parquet")
-    assert table.num_rows == counts["workpiece/result"] and "fcut_y_N" in table.column_names
-    with open(tmp_path / "csv" / "robot_result.csv") as fh:
+    table = pq.read_table(tmp_path / "pq" / "workpiece_results.parquet")
+    assert table.num_rows == sum(per_step["workpiece"].values()) and "fcut_y_N" in table.column_names
+    with open(tmp_path / "csv" / "robot_results.csv") as fh:
         header = fh.readline().strip().split(",")
         n_rows = sum(1 for _ in fh)
-    assert {"t_s", "position_x_m", "velocity_y_m_s", "work_J", "q1_m", "seq", "iteration"} <= set(header)
-    assert n_rows == counts["robot/result"]
+    assert {"t_s", "position_x_m", "velocity_y_m_s", "work_J", "q1_m", "seq", "iteration",
+            "inputs_s0_force_x_N"} <= set(header)
+    assert n_rows == sum(per_step["robot"].values())
     # replay into a Rerun recording (the live view's code), inspected with the rerun CLI
     mono = tmp_path / "mono"
     assert subprocess.run([PY, "-m", "cosim.cli", "mono", str(SHORT), "--out", str(mono), "--quiet"],
@@ -111,11 +121,7 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
     plots = rrd_scalars(rrd)
     for entity, col in (("/dofs/q7", "q7_m"), ("/fig6_robot_deflection/x_q1", "q1_m"), ("/cutting_force/x", "fcut_x_N")):
         assert np.array_equal(plots[entity][1], series[col][1:]), entity
-    per_step: Counter[int] = Counter()
-    with open(out / "run.mcap", "rb") as fh:
-        for _schema, _channel, message in make_reader(fh).iter_messages(topics=[f"cosim/{run}/robot/result"]):
-            per_step[json.loads(message.data)["step"]] += 1
-    assert np.array_equal(plots["/coupling/iterations"][1], [per_step[n] for n in range(2250)])
+    assert np.array_equal(plots["/coupling/iterations"][1], [per_step["robot"][n] for n in range(2250)])
     # redrive: the workpiece fresh against the recorded robot, bit for bit; then a changed model
     for extra, identical in (([], True), (["--set", "cutting.Ktc_MPa=800"], False)):
         report = tmp_path / "redrive.json"
@@ -123,7 +129,7 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
                                "--json", str(report), *extra], capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr
         result = json.loads(report.read_text())
-        assert result["compared"] == counts["workpiece/result"]
+        assert result["compared"] == sum(per_step["workpiece"].values())
         assert (result["identical"] == result["compared"]) is identical
         assert (result["max_abs_diff"] == 0.0) is identical
     # --bus: the recording republished under a new run id, seen by a plain subscriber
@@ -245,12 +251,12 @@ def test_kill_9_of_the_master_then_recover_keeps_every_complete_chunk(victims: s
             if schema.id not in checks:
                 checks[schema.id] = jsonschema.Draft202012Validator(json.loads(schema.data))
             checks[schema.id].validate(body)
-            if body["type"] == "step":
-                steps[body["name"]].append(body["step"])
+            if body["type"] == "results":
+                steps[body["name"]] += records.unpack(codec.decode("results", message.data))["step"].tolist()
             n += 1
     assert n == saved
     for name, got in steps.items():
-        # every step command from the first up to the last complete chunk, none missing
+        # every step record from the first up to the last complete chunk, none missing
         assert len(got) > 1000 and got == list(range(len(got))), name
 
 
@@ -277,3 +283,116 @@ def test_bad_recordings_give_one_line_and_exit_2(tmp_path: Path) -> None:
             proc = subprocess.run([PY, "-m", "cosim.cli", *args], capture_output=True, text=True, timeout=60)
             assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
             assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, (args, proc.stderr)
+
+
+def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    proc = subprocess.run([PY, "-m", "cosim.cli", *args], capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc
+
+
+def test_export_gives_a_row_per_record_with_the_records_values(tmp_path: Path) -> None:
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
+
+    run = drive(tmp_path / "run.mcap", batch=64)
+    cli("export", str(run.path), "--csv", str(tmp_path / "csv"), "--parquet", str(tmp_path / "pq"))
+    names = {"robot_announce", "robot_init", "robot_ready", "robot_results", "robot_bye", "master_stop"}
+    names |= {n.replace("robot", "workpiece") for n in names if n.startswith("robot")}
+    assert {f.stem for f in (tmp_path / "csv").iterdir()} == {f.stem for f in (tmp_path / "pq").iterdir()} == names
+    for name, inputs in (("robot", ("force_x_N", "force_y_N", "force_z_N")),
+                         ("workpiece", ("position_x_m", "position_z_m", "velocity_y_m_s"))):
+        rec = run.records[name]
+        for table in (pq.read_table(tmp_path / "pq" / f"{name}_results.parquet"),
+                      pacsv.read_csv(tmp_path / "csv" / f"{name}_results.csv")):
+            assert table.num_rows == len(rec)
+            cols = table.column_names
+            assert cols[:13] == ["log_time_ns", "publish_time_ns", "sequence", "seq", "step", "iteration", "flags",
+                                 "micro_index", "n_micro", "input_rows", "t_s", "work_J", "compute_s"]
+            assert {f"inputs_s{i}_{c}" for i in range(3) for c in inputs} <= set(cols)
+            assert len(cols) == 13 + rec.dtype["inputs"].shape[0] * rec.dtype["inputs"].shape[1] + \
+                rec.dtype["outputs"].shape[0] + rec.dtype["observe"].shape[0]
+            # every value as recorded, bit for bit (CSV too: Arrow writes the shortest exact decimal)
+            for col, values in (("step", rec["step"]), ("flags", rec["flags"]), ("t_s", rec["t"]),
+                                ("work_J", rec["work"]), (f"inputs_s1_{inputs[0]}", rec["inputs"][:, 1, 0]),
+                                ("q7_m" if name == "workpiece" else "q1_m", rec["observe"][:, 0]),
+                                ("force_y_N" if name == "workpiece" else "velocity_x_m_s",
+                                 rec["outputs"][:, 1 if name == "workpiece" else 3])):
+                assert np.array_equal(table.column(col).to_numpy(), values), (name, col)
+    ready = pq.read_table(tmp_path / "pq" / "robot_ready.parquet")
+    assert ready.num_rows == 1 and {"position_x_m", "q1_m", "instance"} <= set(ready.column_names)
+
+
+def test_export_of_a_mono_recording(tmp_path: Path) -> None:
+    mono = tmp_path / "mono"
+    cli("mono", str(SHORT), "--out", str(mono), "--quiet", "--set", "scenario.duration_s=0.05")
+    cli("export", str(mono / "run.mcap"), "--csv", str(tmp_path / "csv"), "--quiet")
+    npy = np.load(mono / "timeseries.npy")
+    for name, outputs, observe in (("robot", ["position_x_m", "position_y_m", "position_z_m", "velocity_x_m_s",
+                                              "velocity_y_m_s", "velocity_z_m_s"], ["q1_m", "q4_m", "vr_z_m_s"]),
+                                   ("workpiece", ["force_x_N", "force_y_N", "force_z_N"], ["q7_m", "torque_N_m"])):
+        with open(tmp_path / "csv" / f"{name}_results.csv") as fh:
+            header = fh.readline().strip().split(",")
+            rows = sum(1 for _ in fh)
+        assert rows == len(npy) - 1, name
+        assert not any(c.startswith("inputs_") for c in header)  # nothing commands a mono step
+        assert header[header.index("compute_s") + 1:][:len(outputs)] == outputs and set(observe) <= set(header)
+
+
+def test_redrive_follows_the_records_inputs_and_flags(tmp_path: Path) -> None:
+    run = drive(tmp_path / "run.mcap", batch=64)
+    for role in ("robot", "workpiece"):
+        report = tmp_path / f"{role}.json"
+        cli("replay", str(run.path), "--redrive", role, "--json", str(report))
+        result = json.loads(report.read_text())
+        assert result["compared"] == result["identical"] == len(run.records[role]) and result["max_abs_diff"] == 0.0
+        assert [r["iteration"] for r in result["per_command"]] == run.records[role]["iteration"].tolist()
+    # a changed cutting law: the same recorded robot motion, other forces once the tool cuts
+    report = tmp_path / "changed.json"
+    cli("replay", str(run.path), "--redrive", "workpiece", "--json", str(report), "--set", "cutting.Ktc_MPa=800")
+    result = json.loads(report.read_text())
+    assert 0 < result["identical"] < result["compared"] and result["max_abs_diff"] > 1.0
+    cut = [r for r in result["per_command"] if not r["identical"]]
+    assert min(r["t_s"] for r in cut) > 0.05
+
+
+def test_bad_blocks_and_unredrivable_recordings_give_one_line_and_exit_2(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    run = drive(tmp_path / "good.mcap", batch=64, sets=["scenario.duration_s=0.01"])
+    bad = tmp_path / "bad.mcap"
+    # the same messages, one block claiming a record more than its bytes hold
+    with open(run.path, "rb") as src, open(bad, "wb") as fh:
+        writer = Writer(fh)
+        writer.start()
+        reader = make_reader(src)
+        for meta in reader.iter_metadata():
+            writer.add_metadata(meta.name, dict(meta.metadata))
+        schema_ids: dict[int, int] = {}
+        channel_ids: dict[int, int] = {}
+        spoiled = False
+        for schema, channel, message in reader.iter_messages():
+            assert schema is not None
+            if schema.id not in schema_ids:
+                schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channel_ids:
+                channel_ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
+                                                                  schema_ids[schema.id])
+            data = message.data
+            if channel.topic.endswith("workpiece/results") and not spoiled:
+                body = json.loads(data)
+                body["count"] += 1
+                data, spoiled = json.dumps(body).encode(), True
+            writer.add_message(channel_ids[channel.id], message.log_time, data, message.publish_time,
+                               message.sequence)
+        writer.finish()
+    mono = tmp_path / "mono"
+    cli("mono", str(SHORT), "--out", str(mono), "--quiet", "--set", "scenario.duration_s=0.01")
+    for args, says in ((["export", str(bad), "--csv", str(tmp_path / "csv")], "bytes for"),
+                       (["compare", str(bad), str(mono)], "bytes for"),
+                       (["replay", str(bad), "--redrive", "workpiece"], "bytes for"),
+                       (["replay", str(mono / "run.mcap"), "--redrive", "robot"], "no init message")):
+        proc = subprocess.run([PY, "-m", "cosim.cli", *args], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
+        assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr and says in proc.stderr, (args,
+                                                                                                        proc.stderr)
