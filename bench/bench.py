@@ -90,6 +90,15 @@ def whole_command(sets: list[str], scenario: Path = PAPER) -> dict[str, float]:
             "macro_steps": s["rows"] - 1, "mean_iterations": s["mean_iterations"]}
 
 
+def targets(quick: bool) -> dict[str, dict]:
+    short = ["scenario.duration_s=0.5"] if quick else []
+    # a warm-up launch first: the numba cache is keyed on the sources and may need a compile
+    whole_command(["scenario.duration_s=0.01"], SHORT)
+    return {"default_1e-4": whole_command(["cosim.macro_step_s=1e-4", *short]),
+            "jacobi_1e-4": whole_command(["cosim.macro_step_s=1e-4", "cosim.scheme=jacobi", *short]),
+            "default_1e-5": whole_command(short)}
+
+
 def schemes_vs_floor(reps: int, duration: float, n_floor: int) -> dict:
     """Each scheme's distributed macro step (paper scenario, h = 1e-4 s, recording on) beside the
     bare Zenoh patterns with the same hops per iteration, interleaved in the same run."""
@@ -124,9 +133,21 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the overhead runs")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "bench.json")
     ap.add_argument("--no-peers", action="store_true", help="skip HELICS and mosaik (the bench extra)")
+    ap.add_argument("--only-targets", action="store_true",
+                    help="re-measure the whole-command targets only, into the existing --out file")
     ap.add_argument("--only-overheads", action="store_true",
                     help="re-measure the observer overheads only, into the existing --out file")
     args = ap.parse_args()
+    if args.only_targets:
+        os.environ.setdefault("COSIM_LOWLATENCY", "1")
+        res = json.loads(args.out.read_text(encoding="utf-8"))
+        res["targets"] = targets(False)
+        res["targets_date"] = datetime.now(UTC).isoformat()
+        res["command"] = f"python bench/bench.py, targets re-measured with --only-targets on {res['targets_date'][:10]}"
+        res["markdown"] = table(res)
+        print(res["markdown"])
+        args.out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+        return 0
     if args.only_overheads:
         res = json.loads(args.out.read_text(encoding="utf-8"))
         res["overheads"] = overheads(args.repeats, 0.45)
@@ -146,12 +167,7 @@ def main() -> int:
     res["zenoh_rtt"] = zenoh_rtt()
     print(f"zenoh: {res['zenoh_rtt']}", file=sys.stderr, flush=True)
     # the targets of issue 11, as a user runs them (the paper: 26.26 s co-simulation, 13.48 s mono)
-    res["targets"] = {
-        "default_1e-4": whole_command(["cosim.macro_step_s=1e-4"] + (["scenario.duration_s=0.5"] if args.quick else [])),
-        "jacobi_1e-4": whole_command(["cosim.macro_step_s=1e-4", "cosim.scheme=jacobi"]
-                                     + (["scenario.duration_s=0.5"] if args.quick else [])),
-        "default_1e-5": whole_command(["scenario.duration_s=0.5"] if args.quick else []),
-    }
+    res["targets"] = targets(args.quick)
     print(f"targets: {res['targets']}", file=sys.stderr, flush=True)
     res["vs_floor"] = schemes_vs_floor(1 if args.quick else 3, 0.5 if args.quick else 5.0, 3000 if args.quick else 20000)
     if not args.no_peers:

@@ -583,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="in-process co-simulation (robot and workpiece participants, one master)")
     _add_scenario(r)
     r.add_argument("--out", required=True, help="output directory (timeseries.npy, iterations.npy, summary.json)")
-    r.add_argument("--scheme", help="jacobi, gauss-seidel or iterative (cosim.scheme)")
+    r.add_argument("--scheme", help="jacobi, gauss-seidel, iterative or parallel-iterative (cosim.scheme)")
     r.add_argument("--h", help="macro step in s, a whole multiple of the micro step (cosim.macro_step_s)")
     r.add_argument("--extrapolation", help="0, 1 or 2 (cosim.extrapolation)")
     r.add_argument("--acceleration", help="none, constant, aitken or iqn-ils (cosim.acceleration)")

@@ -1,16 +1,19 @@
 """The master process: owns simulated time and enforces the macro-step protocol over Zenoh.
 
-Protocol, master side:
+Protocol, master side (docs/protocol.md):
 
 1. declare the master's liveliness token, collect announcements of the participants the run
-   needs (robot, workpiece); refuse a schema version or ports that do not fit, with one line;
+   needs (``ROLES``); refuse a schema version or ports that do not fit, with one line;
    ignore (and log) a second instance of a name already accepted;
 2. ``init`` each accepted instance with the scenario (the robot first: the workpiece needs the
    robot's outputs at t = 0), wait for ``ready``;
-3. step with the scheme of the scenario (the same master algorithm as ``cosim run``), every
-   result awaited within the step deadline; a participant whose liveliness token leaves aborts
-   the run at once, naming it and the step;
-4. ``stop`` (ok or error), collect the participants' ``bye`` statistics, write ``summary.json``.
+3. ``start`` each with every participant's instance, ports and outputs at t = 0 and the first
+   grant; the participants then step on their own, outputs straight to each other;
+4. run the scheme's algorithm once more on the records the participants send (``results``
+   blocks): every attempt checked, the time series written from checked records, a ``grant``
+   extending the window as it goes; a participant whose liveliness token leaves, or whom a peer
+   names after the step deadline, aborts the run at once, naming it and the step;
+5. ``stop`` (ok or error), collect the participants' ``bye`` statistics, write ``summary.json``.
 
 Exit codes: 0 run complete, 1 run aborted (participant lost, divergence), 2 bad input.
 """

@@ -72,7 +72,8 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
             per_step[channel.topic.split("/")[2]].update(block["step"].tolist())
     for name in ("robot", "workpiece"):
         assert sorted(per_step[name]) == list(range(2250))
-        assert sum(per_step[name].values()) > 2250  # iterations repeat steps
+        # every attempt of every macro step, no more: the iterations the master's check accepted
+        assert sum(per_step[name].values()) == int(np.load(out / "iterations.npy")["iterations"].sum()) > 2250
         assert counts[f"{name}/init"] == counts[f"{name}/ready"] == counts[f"{name}/bye"] == 1
         assert counts[f"{name}/announce"] >= 1
     assert counts["master/stop"] == 1
