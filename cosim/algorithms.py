@@ -120,6 +120,8 @@ class Master:
         self.step = 0
         self.history: dict[str, deque[np.ndarray]] = {robot.name: deque(maxlen=3), workpiece.name: deque(maxlen=3)}
         self.tolerance = {p.name: self._tol_vector(p) for p in (robot, workpiece)}
+        self._port_starts = {p.name: np.cumsum([0] + [port.size for port in p.outputs[:-1]])
+                             for p in (robot, workpiece)}
         self.not_converged = 0
         # what a non-iterative step reports: one pass, nothing measured (read-only)
         self._single = StepStats(1, np.zeros(len(robot.outputs) + len(workpiece.outputs)), True)
@@ -151,12 +153,9 @@ class Master:
     def _signal_residual(self, p: Participant, change: np.ndarray, value: np.ndarray) -> np.ndarray:
         """Per output port of p: max over components of |change| / (abs_tol + rel_tol |value|)."""
         ratio = np.abs(change) / (self.tolerance[p.name] + self.cfg.rel_tol * np.abs(value))
-        out = np.empty(len(p.outputs))
-        start = 0
-        for i, port in enumerate(p.outputs):
-            out[i] = ratio[start:start + port.size].max()
-            start += port.size
-        return out
+        # one call for every port (max is exact, NaN propagates as with a slice's max): this runs
+        # on the critical path of every iteration, in every participant's copy
+        return np.maximum.reduceat(ratio, self._port_starts[p.name]) if ratio.size else ratio
 
     def _not_converged(self, k: int, residual: np.ndarray) -> None:
         self.not_converged += 1
