@@ -187,6 +187,10 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     return conf
 
 
+# Data-plane publishers are not "express": a put then hands the message to Zenoh's sending thread
+# (14-17 us in the caller against 24-28 us when it writes the link itself; serial iterative
+# scheme 532-609 against 572-679 us per step, 4 interleaved pairs, each pair in its favour)
+EXPRESS = False
 SPIN_S = float(os.environ.get("COSIM_SPIN_S", "0.002"))  # how long a wait on the critical path spins before it sleeps
 
 
@@ -268,7 +272,7 @@ class Bus:
             pub = self._pubs.get(key)
             if pub is None:
                 pub = self._pubs[key] = self.session.declare_publisher(
-                    key, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+                    key, express=EXPRESS, congestion_control=zenoh.CongestionControl.BLOCK)
         if self.taps:
             return lambda payload: self.put(key, payload)
         return pub.put  # type: ignore[no-any-return]
