@@ -187,10 +187,11 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     return conf
 
 
-# Data-plane publishers are not "express": a put then hands the message to Zenoh's sending thread
-# (14-17 us in the caller against 24-28 us when it writes the link itself; serial iterative
-# scheme 532-609 against 572-679 us per step, 4 interleaved pairs, each pair in its favour)
-EXPRESS = False
+# Data-plane publishers are "express" (the put writes the link itself). Without it a put costs
+# 14-17 instead of 24-28 us in the caller, and 4 interleaved pairs of short serial iterative runs
+# favoured it by 2-7 %; but the full 5 s paper run then took 41.5 s instead of 31.6 s in the
+# benchmark (one sample each, `python bench/bench.py --only-targets`), so it is not switched.
+EXPRESS = True
 SPIN_S = float(os.environ.get("COSIM_SPIN_S", "0.002"))  # how long a wait on the critical path spins before it sleeps
 
 
