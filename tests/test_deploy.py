@@ -569,6 +569,7 @@ def test_mutual_tls_lets_in_only_a_node_with_a_certificate(tmp_path: Path, monke
     (["robot"], {"COSIM_TLS_CA": "/nonexistent/ca.pem"}, "COSIM_TLS_CA = '/nonexistent/ca.pem': expected a readable"),
     (["router"], {"COSIM_LISTEN": "tls/0.0.0.0:7447"}, "COSIM_TLS_CERT/COSIM_TLS_KEY unset"),
     (["router"], {"COSIM_TLS_MTLS": "maybe"}, "COSIM_TLS_MTLS = 'maybe'"),
+    (["workpiece"], {"COSIM_LOWLATENCY": "fast"}, "COSIM_LOWLATENCY = 'fast': expected 1 or 0"),
     (["master", "--out", "x"], {}, "a scenario file (argument or COSIM_SCENARIO) is required"),
     (["master"], {"COSIM_SCENARIO": "scenarios/short.toml", "COSIM_OUT": "x", "COSIM_SET": "cosim.scheme='x"},
      "COSIM_SET = "),
