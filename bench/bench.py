@@ -133,11 +133,23 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the overhead runs")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "bench.json")
     ap.add_argument("--no-peers", action="store_true", help="skip HELICS and mosaik (the bench extra)")
+    ap.add_argument("--only-floor", action="store_true",
+                    help="re-measure each scheme beside the floor patterns only, into the existing --out file")
     ap.add_argument("--only-targets", action="store_true",
                     help="re-measure the whole-command targets only, into the existing --out file")
     ap.add_argument("--only-overheads", action="store_true",
                     help="re-measure the observer overheads only, into the existing --out file")
     args = ap.parse_args()
+    if args.only_floor:
+        os.environ.setdefault("COSIM_LOWLATENCY", "1")
+        res = json.loads(args.out.read_text(encoding="utf-8"))
+        res["vs_floor"] = schemes_vs_floor(3, 5.0, 20000)
+        res["vs_floor_date"] = datetime.now(UTC).isoformat()
+        res["command"] += f"; schemes beside the floor re-measured with --only-floor on {res['vs_floor_date'][:10]}"
+        res["markdown"] = table(res)
+        print(res["markdown"])
+        args.out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+        return 0
     if args.only_targets:
         os.environ.setdefault("COSIM_LOWLATENCY", "1")
         res = json.loads(args.out.read_text(encoding="utf-8"))

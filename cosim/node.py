@@ -28,6 +28,7 @@ import socket
 import time
 import uuid
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -97,6 +98,14 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             rejected_kinds.add(kind)
             log.warning("rejected: %s (further rejections of this kind are only counted)", reason)
 
+    def decoded(kind: str, payload: bytes) -> Any:
+        """The message, or None after counting it as rejected."""
+        try:
+            return codec.decode(kind, payload, run)
+        except codec.DecodeError as exc:
+            reject(str(exc))
+            return None
+
     def error(message: str, blame: str | None = None) -> None:
         bus.publish(name, Error(run=run, name=name, instance=instance, step=None, message=message, blame=blame))
 
@@ -128,22 +137,14 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             log.error("the run ended before this participant %s", "joined" if model is None else "started stepping")
             return EXIT_FAILED
         if kind == "start":
-            try:
-                msg = codec.decode("start", payload, run)
-            except codec.DecodeError as exc:
-                reject(str(exc))
+            if (msg := decoded("start", payload)) is None:
                 continue
             if model is None or msg.instance != instance or msg.name != name:
                 reject(f"start: for {msg.name}/{msg.instance} before or outside this participant's handshake")
                 continue
             start = msg
             continue
-        if kind != "init":
-            continue
-        try:
-            init = codec.decode("init", payload, run)
-        except codec.DecodeError as exc:
-            reject(str(exc))
+        if kind != "init" or (init := decoded("init", payload)) is None:
             continue
         if init.instance != instance:
             if model is None:
@@ -208,10 +209,7 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             log.error("the master of run %r is gone", run)
             return EXIT_FAILED
         if kind == "stop":
-            try:
-                stop = codec.decode("stop", payload, run)
-            except codec.DecodeError as exc:
-                reject(str(exc))
+            if (stop := decoded("stop", payload)) is None:
                 continue
             stats["cpu_s"] = time.process_time()
             bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]

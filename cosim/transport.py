@@ -205,10 +205,6 @@ class Receiver:
     def __init__(self, sub: Any) -> None:
         self._sub = sub
 
-    def poll(self) -> bytes | None:
-        sample = self._sub.try_recv()
-        return None if sample is None else sample.payload.to_bytes()
-
     def wait(self, deadline: float, interrupted: Callable[[], bool] = lambda: False) -> bytes | None:
         """The next payload, or None at ``deadline`` (time.monotonic) or once ``interrupted()``."""
         try_recv = self._sub.try_recv

@@ -66,18 +66,25 @@ class Inbox:
             self._logged.add((name, kind))
             self.log.warning("rejected %s from %s: %s", kind, name, reason)
 
+    def _next(self, deadline: float) -> tuple[str, str, Any] | None:
+        """The next (sender, kind, payload), or None at ``deadline`` (time.monotonic)."""
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return None
+        try:
+            return self.queue.get(timeout=left)
+        except queue.Empty:
+            return None
+
     def wait(self, member: Checked, kind: str, deadline: float, what: str) -> Any:
         """Dispatch messages until ``member`` has one of ``kind`` (``ready``: returned; ``results``:
         its record queue is not empty). Any participant's error or loss raises."""
         while not (kind == "results" and member.pending):
-            left = deadline - time.monotonic()
-            if left <= 0:
+            item = self._next(deadline)
+            if item is None:
                 raise ParticipantLostError(f"{member.name} did not answer {what} within "
                                            f"{member.timeout if kind == 'results' else member.init_timeout:g} s")
-            try:
-                name, got, payload = self.queue.get(timeout=left)
-            except queue.Empty:
-                continue
+            name, got, payload = item
             sender = self.members[name]
             if got == "lost":
                 sender.lost_seen = True
@@ -111,13 +118,10 @@ class Inbox:
         """The participants' statistics, as far as they say bye before ``deadline``. A bye comes
         after a participant's last records and before its token leaves, on the same route."""
         while any(m.bye is None and not m.lost_seen for m in self.members.values()):
-            left = deadline - time.monotonic()
-            if left <= 0:
+            item = self._next(deadline)
+            if item is None:
                 break
-            try:
-                name, got, payload = self.queue.get(timeout=left)
-            except queue.Empty:
-                break
+            name, got, payload = item
             member = self.members[name]
             if got == "lost":
                 member.lost_seen = True
