@@ -41,7 +41,7 @@ PONG = """
 import sys, time
 sys.path.insert(0, {root!r})
 from cosim.transport import Bus, config
-bus = Bus("bench", config("peer", [{ep!r}], []))
+bus = Bus("bench", config("peer", [{ep!r}], []), None)
 bus.subscribe("bench/ping", lambda k, p: bus.put("bench/pong", p))
 time.sleep({secs})
 bus.close()
@@ -51,7 +51,7 @@ bus.close()
 def zenoh_rtt(n: int = 3000) -> dict[str, float]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     pong = subprocess.Popen([sys.executable, "-c", PONG.format(root=str(ROOT), ep=ep, secs=30)])
-    bus = Bus("bench", config("peer", [], [ep]))
+    bus = Bus("bench", config("peer", [], [ep]), None)
     try:
         q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         bus.subscribe("bench/pong", lambda k, p: q.put(p))

@@ -226,16 +226,18 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from cosim.transport import DEFAULT_ENDPOINT, ConfigError, endpoints, process_config
+    from cosim import auth
+    from cosim.transport import DEFAULT_ENDPOINT, ConfigError, endpoints, open_session, process_config
 
     listen = endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
     try:
         conf = process_config("router", args.listen, args.connect, hub=True)
-    except ConfigError as exc:
+        key = auth.load()  # with it, the router links only with the run's own processes
+    except (ConfigError, auth.RunKeyError) as exc:
         raise UserError(f"router: {exc}") from None
     conf.insert_json5("adminspace/enabled", "true")  # read-only: the master asks it whether it is alive
     try:
-        session = zenoh.open(conf)
+        session = open_session(conf, key)
     except zenoh.ZError as exc:
         raise UserError(f"router: cannot listen on {', '.join(listen)}: {exc}") from None
     done = threading.Event()
@@ -248,15 +250,37 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_key(args: argparse.Namespace) -> int:
+    from cosim import auth
+
+    path = Path(args.file)
+    try:
+        auth.write(path, auth.new_key())
+    except FileExistsError:
+        raise UserError(f"key file {args.file}: exists already (a run's processes must share one key: "
+                        f"reuse it, or remove it first)") from None
+    except OSError as exc:
+        raise UserError(f"key file {args.file}: cannot create it ({exc.strerror})") from None
+    print(f"key {auth.fingerprint(auth.parse(path.read_bytes(), args.file))} -> {args.file} (mode 600); give it to "
+          f"every process of the run as COSIM_KEY_FILE")
+    return 0
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     import os
     import signal
     import subprocess
     import uuid
 
+    from cosim import auth
     from cosim.transport import check_run_id, free_port
 
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
+    # the run's key: the user's (COSIM_KEY_FILE, to let other processes join), else a new one
+    # per run, handed to each child through a pipe of its own (never argv, env or a file)
+    key = auth.load(dict(os.environ, COSIM_INSECURE=os.environ.get("COSIM_INSECURE") or "1"))
+    if key is None and os.environ.get("COSIM_INSECURE", "").strip().lower() not in ("1", "true", "yes"):
+        key = auth.new_key()
     run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = Path(args.out)
@@ -271,18 +295,32 @@ def cmd_launch(args: argparse.Namespace) -> int:
     # the data plane: each participant listens on a port of its own and connects to the master
     # and to every participant before it, so that no link depends on Zenoh's gossip; which lets
     # the three use the low-latency transport (cosim.transport.config)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = {k: v for k, v in os.environ.items() if k not in ("COSIM_KEY_FILE", "COSIM_KEY_FD")}
+    env.update(PYTHONUNBUFFERED="1")
     env.setdefault("COSIM_LOWLATENCY", "1")
+
+    def spawn(cmd: list[str], **kw: Any) -> subprocess.Popen[bytes]:
+        if key is None:
+            return subprocess.Popen(cmd, env=env, **kw)
+        read, write = os.pipe()
+        try:
+            proc = subprocess.Popen(cmd, env=dict(env, COSIM_KEY_FD=str(read)), pass_fds=(read,), **kw)
+        finally:
+            os.close(read)
+        with os.fdopen(write, "w") as pipe:
+            pipe.write(key.hex())
+        return proc
+
     print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
     try:
-        procs["master"] = subprocess.Popen(master_cmd, env=env)
+        procs["master"] = spawn(master_cmd)
         wired = [endpoint]
         for role in ("robot", "workpiece"):
             own = f"tcp/127.0.0.1:{free_port()}"
             with open(logs / f"{role}.log", "wb") as log_file:
-                procs[role] = subprocess.Popen([sys.executable, "-m", f"{role}_node", "--run", run, "--listen", own,
-                                                *(x for ep in wired for x in ("--connect", ep))],
-                                               env=env, stdout=log_file, stderr=subprocess.STDOUT)
+                procs[role] = spawn([sys.executable, "-m", f"{role}_node", "--run", run, "--listen", own,
+                                     *(x for ep in wired for x in ("--connect", ep))],
+                                    stdout=log_file, stderr=subprocess.STDOUT)
             wired.append(own)
         code = procs["master"].wait()
     except KeyboardInterrupt:
@@ -464,11 +502,11 @@ def _redrive(src: Path, args: argparse.Namespace) -> int:
 def _republish(src: Path, run: str, args: argparse.Namespace) -> int:
     import uuid
 
-    from cosim import codec, recording
+    from cosim import auth, codec, recording
     from cosim.transport import Bus, check_run_id, process_config
 
     new_run = check_run_id(args.new_run) if args.new_run else f"replay-{uuid.uuid4().hex[:8]}"
-    bus = Bus(new_run, process_config("peer", args.listen, args.connect))
+    bus = Bus(new_run, process_config("peer", args.listen, args.connect), auth.load())
     n = 0
     try:
         time.sleep(0.5)  # let the session meet its peers before publishing
@@ -512,12 +550,13 @@ def _view_from_bus(args: argparse.Namespace, run: str, view: Any) -> None:
     import signal
     import threading
 
+    from cosim import auth
     from cosim.transport import Bus, process_config
 
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    bus = Bus(run, process_config("peer", args.listen, args.connect))
+    bus = Bus(run, process_config("peer", args.listen, args.connect), auth.load())
     lock = threading.Lock()
 
     def on_sample(key: str, payload: bytes) -> None:
@@ -605,6 +644,10 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--reference", help="with --rerun: a cosim mono run directory for the eq. 1 error plots")
     la.set_defaults(func=cmd_launch)
 
+    ky = sub.add_parser("key", help="make a run key file (COSIM_KEY_FILE) for processes started by hand or in containers")
+    ky.add_argument("file", help="where to write it (created with mode 600; refused if it exists)")
+    ky.set_defaults(func=cmd_key)
+
     ro = sub.add_parser("router", help="a Zenoh router, for nodes on several machines")
     ro.add_argument("--listen", action="append", help="endpoint(s) (default tcp/127.0.0.1:7447; env COSIM_LISTEN)")
     ro.add_argument("--connect", action="append", help="other routers to connect to (env COSIM_CONNECT)")
@@ -686,10 +729,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (UserError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # a bad Zenoh setting in the environment (COSIM_LEASE_S, COSIM_TLS_*, ...)
+    except ValueError as exc:  # a bad Zenoh setting or run key in the environment (COSIM_LEASE_S, COSIM_KEY_FILE, ...)
+        from cosim.auth import RunKeyError
         from cosim.transport import ConfigError
 
-        if not isinstance(exc, ConfigError):
+        if not isinstance(exc, (ConfigError, RunKeyError)):
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2

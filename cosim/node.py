@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim import codec
+from cosim import auth, codec
 from cosim.algorithms import CouplingError
 from cosim.dataplane import Control, Ended, PeerLostError, Stepper
 from cosim.participant import Participant
@@ -212,6 +212,7 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             if (stop := decoded("stop", payload)) is None:
                 continue
             stats["cpu_s"] = time.process_time()
+            stats["refused"] = bus.refused_total
             bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
             # give the bye time to leave before the session (and the token) closes
             time.sleep(0.2)
@@ -240,7 +241,7 @@ def main(argv: list[str] | None, role: str, template: type[Participant],
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name}: %(message)s", stream=sys.stderr)
     try:
-        bus = Bus(args.run, process_config(args.mode, args.listen, args.connect))
+        bus = Bus(args.run, process_config(args.mode, args.listen, args.connect), auth.load())
     except (ValueError, TransportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -145,13 +145,15 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
            stop: threading.Event | None = None, grace_s: float = 1.0, idle_timeout_s: float = 600.0) -> McapLog:
     """Record run ``run`` until its master says stop (plus ``grace_s`` for the byes), the master
     leaves, or ``stop`` is set."""
+    from cosim import auth
     from cosim.transport import Bus
 
+    key = auth.load()  # before the file exists: no key, no recording
     log = McapLog(out, run)
     log.metadata("cosim", {"version": __version__, "run": run, "schema_version": str(schemas.SCHEMA_VERSION)})
     if scenario_file is not None:
         log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())
-    bus = Bus(run, conf)
+    bus = Bus(run, conf, key)
     finished = stop or threading.Event()
     end_at: list[float] = []
     saw_init = threading.Event()

@@ -21,22 +21,29 @@ value is a :class:`ConfigError` naming the variable, the value and what was expe
 from __future__ import annotations
 
 import contextlib
+import hmac
 import json
+import logging
 import os
 import re
 import socket
+import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
 
-from cosim import codec
+from cosim import auth, codec
 from schemas.messages import Message
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_LEASE_S = 3.0  # zenoh's own default is 10 s; a link silent this long is closed
+# Our largest message is a block of records (a mono recording's results: ~0.6 MB); Zenoh's own
+# limit is 1 GiB, which lets one stranger's message take a gigabyte of a process's memory.
+MAX_MESSAGE_BYTES = 4 << 20
 MODES = ("peer", "client", "router")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(.+)$")
@@ -153,14 +160,25 @@ def process_config(mode: str, listen_cli: list[str] | None, connect_cli: list[st
     connect = [check_endpoint(e, "--connect/COSIM_CONNECT") for e in endpoints(connect_cli, "COSIM_CONNECT")]
     if not listen and not connect:
         (listen if hub else connect).append(DEFAULT_ENDPOINT)
-    return config(mode, listen, connect, extra=env_settings(listen, connect))
+    extra = env_settings(listen, connect)
+    tls = [e for e in listen + connect if e.startswith("tls/")]
+    if tls:
+        # one plain listener beside the TLS links and anyone can connect without a certificate
+        plain = [e for e in listen + connect if not e.startswith("tls/")]
+        if plain:
+            raise ConfigError(f"{plain[0]!r} beside {tls[0]!r}: with TLS every endpoint must be tls/ (a plain one "
+                              f"lets anyone in without a certificate)")
+        if not listen and mode == "peer" and "transport/link/tls/listen_certificate" in extra:
+            listen = ["tls/127.0.0.1:0"]
+    return config(mode, listen, connect, extra=extra, plain_listener=not tls)
 
 
 def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str] = (),
-           extra: dict[str, Any] | None = None) -> zenoh.Config:
+           extra: dict[str, Any] | None = None, plain_listener: bool = True) -> zenoh.Config:
     """A Zenoh configuration that never scouts by multicast and listens where it is told (by
-    default on an ephemeral loopback port, never on every interface)."""
-    listen = list(listen) or ["tcp/127.0.0.1:0"]
+    default on an ephemeral loopback port, never on every interface; with ``plain_listener``
+    false, nowhere)."""
+    listen = list(listen) or (["tcp/127.0.0.1:0"] if plain_listener else [])
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
@@ -172,6 +190,7 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     # every put carries its publisher's clock: recorders use it as the publish time
     conf.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
     conf.insert_json5("transport/link/tx/lease", str(int(DEFAULT_LEASE_S * 1000)))
+    conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
     if lowlatency():
         # Zenoh's low-latency transport writes each message straight to the link instead of
         # through the batching pipeline: a loopback round trip 50-93 us instead of 78-124 and a
@@ -202,15 +221,22 @@ class Receiver:
     ~45 us; a spin without the yield starves the other processes of a 2-core machine), then polls
     at 50 us, then 1 ms, so a long wait costs no CPU."""
 
-    def __init__(self, sub: Any) -> None:
+    def __init__(self, sub: Any, accept: Callable[[Any], list[bytes]]) -> None:
         self._sub = sub
+        self._accept = accept
+        self._due: deque[bytes] = deque()
 
     def wait(self, deadline: float, interrupted: Callable[[], bool] = lambda: False) -> bytes | None:
-        """The next payload, or None at ``deadline`` (time.monotonic) or once ``interrupted()``."""
-        try_recv = self._sub.try_recv
+        """The next payload the run's key opens, or None at ``deadline`` (time.monotonic) or once
+        ``interrupted()``. Refused samples are counted by the bus and skipped."""
+        due, try_recv, accept = self._due, self._sub.try_recv, self._accept
+        if due:
+            return due.popleft()
         sample = try_recv()
         if sample is not None:
-            return bytes(sample.payload.to_bytes())
+            due.extend(accept(sample))
+            if due:
+                return due.popleft()
         now = time.monotonic()
         spin_until = now + SPIN_S
         slow_after = now + 0.05
@@ -218,7 +244,10 @@ class Receiver:
         while True:
             sample = try_recv()
             if sample is not None:
-                return bytes(sample.payload.to_bytes())
+                due.extend(accept(sample))
+                if due:
+                    return due.popleft()
+                continue
             now = time.monotonic()
             if now >= deadline or interrupted():
                 return None
@@ -228,13 +257,39 @@ class Receiver:
                 time.sleep(5e-5 if now < slow_after else 1e-3)
 
 
-class Bus:
-    """One Zenoh session of one process in one run."""
+def open_session(conf: zenoh.Config, key: bytes | None) -> zenoh.Session:
+    """A session; with a run key, one that links only with sessions holding the same key (Zenoh's
+    user/password authentication, credentials derived from the key). Zenoh reads the password
+    dictionary from a file at open: it lives in a private directory for that moment only."""
+    if key is None or os.environ.get("COSIM_ZENOH_AUTH", "1").strip() == "0":
+        return zenoh.open(conf)
+    user, password = auth.zenoh_credentials(key)
+    with tempfile.TemporaryDirectory(prefix="cosim-auth-") as private:  # mode 0700
+        dictionary = os.path.join(private, "users")
+        fd = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{user}:{password}\n")
+        conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password,
+                                                               "dictionary_file": dictionary}))
+        return zenoh.open(conf)
 
-    def __init__(self, run: str, conf: zenoh.Config) -> None:
+
+class Bus:
+    """One Zenoh session of one process in one run. With a run key (:mod:`cosim.auth`) every put
+    is sealed, every received message is opened before anyone sees it, and only tokens tagged with
+    the key count; ``key=None`` is an open run (``COSIM_INSECURE=1``), where anyone may speak."""
+
+    def __init__(self, run: str, conf: zenoh.Config, key: bytes | None) -> None:
         self.run = check_run_id(run)
+        self.secret = key
+        self._sealer = auth.Sealer(key) if key is not None else None
+        self._opener = auth.Opener(key, self._sealer) if key is not None and self._sealer is not None else None
+        self.refused: dict[str, int] = {}  # "<kind> from <name>: <why>" -> count
+        self._refused_lock = threading.Lock()
+        self._deliver = threading.RLock()
+        self._log = logging.getLogger("cosim.bus")
         try:
-            self.session = zenoh.open(conf)
+            self.session = open_session(conf, key)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open a Zenoh session: {exc}") from None
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -244,35 +299,73 @@ class Bus:
         # observers of every message this process sends or receives (the master's recorder, view)
         self.taps: list[Callable[[str, bytes, int | None], None]] = []
 
+    @property
+    def refused_total(self) -> int:
+        return sum(self.refused.values())
+
     def key(self, participant: str, message: str) -> str:
         return f"cosim/{self.run}/{participant}/{message}"
+
+    def _refuse(self, key: str, why: str) -> None:
+        parts = key.split("/")
+        name, kind = (parts[2], parts[3]) if len(parts) >= 4 else ("?", key)
+        what = f"{kind} from {name!r}: {re.sub(r'[0-9]+', 'N', why.split(' (')[0])}"
+        with self._refused_lock:
+            first = what not in self.refused
+            self.refused[what] = self.refused.get(what, 0) + 1
+        if first:  # once per kind, sender and cause: a flood must not flood the log too
+            self._log.warning("refused %s on %s: %s (further ones are only counted)", kind, key, why)
+
+    def _accept(self, sample: Any) -> list[bytes]:
+        """The payloads due with this sample of the run: usually just its own; none (counted) if the
+        run's key does not open it; more if it completes a sender's sequence (cosim.auth.Opener)."""
+        key = str(sample.key_expr)
+        size = len(sample.payload)
+        if size > MAX_MESSAGE_BYTES:
+            self._refuse(key, f"{size} bytes, more than {MAX_MESSAGE_BYTES}")
+            return []
+        if self._opener is None:
+            return [bytes(sample.payload.to_bytes())]
+        att = sample.attachment
+        if att is None:  # refused before its payload is copied: a flood costs no memory
+            self._refuse(key, "no seal (sent without the run key)")
+            return []
+        why, due = self._opener.open(key, bytes(sample.payload.to_bytes()), bytes(att.to_bytes()))
+        if why is not None:
+            self._refuse(key, why)
+        return due
 
     def publish(self, participant: str, message: Message) -> None:
         key = self.key(participant, str(message.__struct_config__.tag))
         self.put(key, codec.encode(message))
 
-    def put(self, key: str, payload: bytes) -> None:
+    def _publisher(self, key: str, express: bool) -> zenoh.Publisher:
         with self._lock:
             pub = self._pubs.get(key)
             if pub is None:
-                pub = self.session.declare_publisher(key, express=True,
-                                                     congestion_control=zenoh.CongestionControl.BLOCK)
-                self._pubs[key] = pub
-        pub.put(payload)
+                pub = self._pubs[key] = self.session.declare_publisher(
+                    key, express=express, congestion_control=zenoh.CongestionControl.BLOCK)
+        return pub
+
+    def put(self, key: str, payload: bytes) -> None:
+        pub = self._publisher(key, True)
+        if self._sealer is not None:
+            pub.put(payload, attachment=self._sealer.seal(key.encode(), payload))
+        else:
+            pub.put(payload)
         for tap in self.taps:
             tap(key, payload, None)
 
     def sender(self, participant: str, kind: str) -> Callable[[bytes], None]:
         """A put on one key with its publisher declared once (the data plane's hot path)."""
         key = self.key(participant, kind)
-        with self._lock:
-            pub = self._pubs.get(key)
-            if pub is None:
-                pub = self._pubs[key] = self.session.declare_publisher(
-                    key, express=EXPRESS, congestion_control=zenoh.CongestionControl.BLOCK)
+        pub = self._publisher(key, EXPRESS)
         if self.taps:
             return lambda payload: self.put(key, payload)
-        return pub.put  # type: ignore[no-any-return]
+        if self._sealer is None:
+            return pub.put  # type: ignore[no-any-return]
+        seal, key_bytes, put = self._sealer.seal, key.encode(), pub.put
+        return lambda payload: put(payload, attachment=seal(key_bytes, payload))
 
     def receiver(self, key: str, capacity: int = 1024) -> Receiver:
         """Polled subscriber of other processes' messages. Declare it well before the first
@@ -281,17 +374,20 @@ class Bus:
         sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity),
                                               allowed_origin=zenoh.Locality.REMOTE)
         self._entities.append(sub)
-        return Receiver(sub)
+        return Receiver(sub, self._accept)
 
     def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
-            key, payload = str(sample.key_expr), sample.payload.to_bytes()
-            if self.taps:
-                ts = sample.timestamp
-                stamp = ts.get_time_as_ntp64().as_nanos() if ts is not None else None
-                for tap in self.taps:
-                    tap(key, payload, stamp)
-            callback(key, payload)
+            with self._deliver:  # the order the opener released them in, whichever link brought them
+                due = self._accept(sample)
+                key = str(sample.key_expr)
+                for payload in due:
+                    if self.taps:
+                        ts = sample.timestamp
+                        stamp = ts.get_time_as_ntp64().as_nanos() if ts is not None else None
+                        for tap in self.taps:
+                            tap(key, payload, stamp)
+                    callback(key, payload)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
 
@@ -299,32 +395,48 @@ class Bus:
         """As :meth:`subscribe`, plus the publish time (ns since the epoch) when stamped."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            ts = sample.timestamp
-            callback(str(sample.key_expr), sample.payload.to_bytes(),
-                     ts.get_time_as_ntp64().as_nanos() if ts is not None else None)
+            with self._deliver:
+                due = self._accept(sample)
+                ts = sample.timestamp
+                for payload in due:
+                    callback(str(sample.key_expr), payload,
+                             ts.get_time_as_ntp64().as_nanos() if ts is not None else None)
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
+
+    def _logical(self, token_key: str) -> str | None:
+        """``cosim/<run>/<name>/alive/<instance>`` of a token key that carries the run's tag, else None."""
+        logical, _, tag = token_key.rpartition("/")
+        if self.secret is None or hmac.compare_digest(tag, auth.token_tag(self.secret, logical)):
+            return logical
+        self._refuse(logical.replace("/alive/", "/alive-token/", 1), "liveliness token without the run's tag")
+        return None
 
     def connected_peers(self) -> int:
         return len(list(self.session.info.peers_zid())) + len(list(self.session.info.routers_zid()))
 
     def token(self, participant: str, instance: str) -> None:
-        self._entities.append(self.session.liveliness().declare_token(self.key(participant, f"alive/{instance}")))
+        logical = self.key(participant, f"alive/{instance}")
+        tagged = f"{logical}/{auth.token_tag(self.secret, logical)}"
+        self._entities.append(self.session.liveliness().declare_token(tagged))
 
     def watch_liveliness(self, key: str, callback: Callable[[str, bool], None], history: bool = True) -> None:
-        """``callback(key, alive)`` for every liveliness token matching ``key`` appearing/leaving."""
+        """``callback(key, alive)`` for every liveliness token of the run matching ``key``
+        (``.../alive/<instance>``, wildcards allowed) appearing/leaving; untagged ones count for nothing."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+            logical = self._logical(str(sample.key_expr))
+            if logical is not None:
+                callback(logical, sample.kind == zenoh.SampleKind.PUT)
 
-        self._entities.append(self.session.liveliness().declare_subscriber(key, on_sample, history=history))
+        self._entities.append(self.session.liveliness().declare_subscriber(f"{key}/*", on_sample, history=history))
 
     def alive(self, key: str, timeout_s: float = 0.5) -> list[str]:
-        """Keys of the liveliness tokens matching ``key`` right now."""
+        """Keys (``.../alive/<instance>``) of the run's liveliness tokens matching ``key`` right now."""
         found = []
-        for reply in self.session.liveliness().get(key, timeout=timeout_s):
-            if reply.ok is not None:
-                found.append(str(reply.ok.key_expr))
+        for reply in self.session.liveliness().get(f"{key}/*", timeout=timeout_s):
+            if reply.ok is not None and (logical := self._logical(str(reply.ok.key_expr))) is not None:
+                found.append(logical)
         return found
 
     def close(self, timeout_s: float = 2.0) -> None:

@@ -32,7 +32,7 @@ import time
 import uuid
 from pathlib import Path
 
-from cosim import codec
+from cosim import auth, codec
 from cosim.algorithms import CouplingError
 from cosim.progress import Progress
 from cosim.rundir import write_json, write_run_dir
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
-        bus = Bus(args.run, process_config(args.mode, args.listen, args.connect, hub=True))
+        bus = Bus(args.run, process_config(args.mode, args.listen, args.connect, hub=True), auth.load())
     except (ValueError, TransportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -275,7 +275,11 @@ def main(argv: list[str] | None = None) -> int:
                 feed.close()
     wall = time.perf_counter() - start
     summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
+    refused = {"master": dict(bus.refused)} | {n: b["refused"] for n, b in stats.items() if b and b.get("refused")}
     summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3), rejected=inbox.rejected,
+                   authenticated=bus.secret is not None,
+                   key_id=auth.fingerprint(bus.secret) if bus.secret is not None else None,
+                   refused=refused, attacked=bool(bus.refused) or len(refused) > 1,
                    master_cpu_s=round(time.process_time(), 3),
                    participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
                                  for n, p in proxies.items()})

@@ -20,6 +20,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+import msgspec
 import numpy as np
 
 from cosim import codec, records
@@ -132,10 +133,7 @@ class Inbox:
                     continue
                 if bye.instance == member.instance:
                     member.bye = bye.stats
-        return {name: None if m.bye is None else {"steps": m.bye.steps, "commands": m.bye.commands,
-                                                   "restores": m.bye.restores, "rejected": m.bye.rejected,
-                                                   "compute_s": m.bye.compute_s, "cpu_s": m.bye.cpu_s}
-                for name, m in self.members.items()}
+        return {name: None if m.bye is None else msgspec.structs.asdict(m.bye) for name, m in self.members.items()}
 
 
 class Checked(Participant):

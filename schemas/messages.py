@@ -132,6 +132,7 @@ class Stats(msgspec.Struct, forbid_unknown_fields=True):
     rejected: int
     compute_s: float  # in the model's step
     cpu_s: float = 0.0  # the whole process, every thread (Zenoh's included)
+    refused: int = 0  # messages and tokens the run's key did not open (strangers', replays)
 
 
 class Bye(Message, tag="bye"):

@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim import codec, scenario
+from cosim import auth, codec, scenario
 from cosim.transport import Bus, config, free_port
 from master_node import harness
-from schemas.messages import SCHEMA_VERSION, Announce, Output, Port
+from schemas.messages import SCHEMA_VERSION, Announce, Port
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ROOT / "scenarios" / "short.toml"
@@ -65,8 +65,11 @@ def start_run(procs: Procs, run: str, out: Path, *sets: str, endpoint: str, rout
     sargs = [x for kv in sets for x in ("--set", kv)]
     master = procs.start(f"master-{run}", "-m", "master_node", str(SHORT), "--out", str(out), "--run", run, *where,
                          "--quiet", *sargs, *master_args)
-    robot = procs.start(f"robot-{run}", "-m", "robot_node", "--run", run, "--connect", endpoint)
-    wp = procs.start(f"workpiece-{run}", "-m", "workpiece_node", "--run", run, "--connect", endpoint)
+    # the participants wired to each other as `cosim launch` does, not through Zenoh's gossip
+    own = () if router else ("--listen", f"tcp/127.0.0.1:{free_port()}")
+    robot = procs.start(f"robot-{run}", "-m", "robot_node", "--run", run, "--connect", endpoint, *own)
+    wp = procs.start(f"workpiece-{run}", "-m", "workpiece_node", "--run", run, "--connect", endpoint,
+                     *(("--connect", own[1]) if own else ()))
     return {"master": master, "robot": robot, "workpiece": wp}
 
 
@@ -194,54 +197,13 @@ def _instance(procs: Procs, master: str, name: str) -> str:
     raise AssertionError(f"{name} never joined")
 
 
-def test_garbled_foreign_and_replayed_messages_are_rejected(procs: Procs, tmp_path: Path) -> None:
-    """A process of the same network puts garbage, other runs' messages, a stranger's outputs and
-    a replay of the robot's own first output on the data plane (the workpiece reads it), and the
-    same on the robot's results to the master: each is refused and counted, the run is unchanged."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    out = tmp_path / "out"
-    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.45")
-    ps = start_run(procs, "noise", out, *sets, endpoint=endpoint)
-    wait_for(lambda: _stepping(out), 120, "the run to step")
-    bus = Bus("noise", config("peer", [], [endpoint]))
-    try:
-        time.sleep(0.5)  # let the session join
-        good = Output(run="noise", name="robot", instance="?", step=10**9, iteration=0, outputs=[0.0] * 6)
-        replay = Output(run="noise", name="robot", instance=_instance(procs, "master-noise", "robot"), step=0,
-                        iteration=0, outputs=[1.0] * 6)
-        payloads = [
-            b"\x00\xffnot json",                                                 # garbled
-            codec.encode(good)[:40],                                             # truncated
-            codec.encode(Output(**{**_fields(good), "run": "someone-else"})),   # another run
-            codec.encode(good),                                                  # a stranger's instance
-            b'{"type":"output","schema_version":7,"run":"noise"}',               # another schema version
-            codec.encode(replay),                                                # the robot's step 0, again
-        ]
-        for payload in payloads:
-            bus.put(bus.key("robot", "output"), payload)
-            bus.put(bus.key("robot", "results"), payload)
-        time.sleep(0.5)
-    finally:
-        bus.close()
-    assert wait_all(ps, 240) == {"master": 0, "robot": 0, "workpiece": 0}
-    assert_identical(out, in_process(tmp_path, *sets))
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["participants"]["workpiece"]["bye"]["rejected"] == len(payloads)
-    assert summary["rejected"] == len(payloads)
-    assert "rejected" in procs.log("workpiece-noise")
-
-
-def _fields(msg: Output) -> dict:
-    return {f: getattr(msg, f) for f in msg.__struct_fields__}
-
-
 @pytest.mark.parametrize("problem", ["schema", "ports"])
 def test_handshake_refuses_a_bad_announcement(problem: str, procs: Procs, tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out"
     master = procs.start("master", "-m", "master_node", str(SHORT), "--out", str(out), "--run", "hs", "--listen",
                          endpoint, "--quiet", "--init-timeout", "30")
-    bus = Bus("hs", config("peer", [], [endpoint]))
+    bus = Bus("hs", config("peer", [], [endpoint]), auth.load())  # an insider with a bad announcement
     try:
         time.sleep(1.0)
         ann = Announce(run="hs", name="robot", role="robot", instance="fake", pid=1, host="test",
@@ -286,55 +248,3 @@ def test_ctrl_c_on_launch_stops_all_three_processes(tmp_path: Path) -> None:
         launch.wait(timeout=10)
         if launch.stdout:
             launch.stdout.close()
-
-
-ROGUE = """
-import sys, time
-import msgspec
-from cosim import codec
-from cosim.transport import Bus, config
-from schemas.messages import Output
-run, endpoint, instance, seconds = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
-bus = Bus(run, config("peer", [], [endpoint]))
-seen = bus.receiver(bus.key("robot", "output"))
-send = bus.sender("robot", "output")
-forged = 0
-end = time.monotonic() + seconds
-try:
-    while time.monotonic() < end:
-        payload = seen.wait(min(end, time.monotonic() + 0.5))
-        if payload is None:
-            continue
-        real = msgspec.json.decode(payload, type=Output)
-        # the robot's next step, ahead of the robot, with its instance id
-        send(codec.encode(Output(run=run, name="robot", instance=instance, step=real.step + 1, iteration=0,
-                                 outputs=[x * 1.001 for x in real.outputs])))
-        forged += 1
-finally:
-    bus.close()
-print("forged", forged)
-"""
-
-
-def test_a_forged_output_cannot_change_a_result_unnoticed(procs: Procs, tmp_path: Path) -> None:
-    """A process on the run's network that knows the robot's instance id publishes, for each robot
-    output it sees, a slightly wrong output for the robot's next step ahead of the robot. The
-    workpiece takes some of them; the master's check of the workpiece's records (inputs built from
-    the robot's recorded outputs) refuses the first such step: the run fails naming it, and every
-    row written before is a checked one."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    out = tmp_path / "out"
-    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.45")
-    ps = start_run(procs, "forge", out, *sets, endpoint=endpoint)
-    wait_for(lambda: _stepping(out), 120, "the run to step")
-    rogue = procs.start("rogue", "-c", ROGUE, "forge", endpoint, _instance(procs, "master-forge", "robot"), "5")
-    codes = wait_all(ps, 60)
-    rogue.wait(timeout=20)
-    assert codes["master"] == 1, procs.log("master-forge")[-1500:]
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "error"
-    assert "workpiece stepped step" in summary["reason"] and "differ" in summary["reason"], summary["reason"]
-    # what was written agrees with the in-process run, row for row
-    ts = np.load(out / "timeseries.npy")
-    ref = in_process(tmp_path, *sets)[0][: len(ts)]
-    assert len(ts) > 4096 and all(np.array_equal(ts[n], ref[n]) for n in ts.dtype.names or ())

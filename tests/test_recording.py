@@ -134,10 +134,11 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
         assert (result["identical"] == result["compared"]) is identical
         assert (result["max_abs_diff"] == 0.0) is identical
     # --bus: the recording republished under a new run id, seen by a plain subscriber
+    from cosim import auth
     from cosim.transport import Bus, config, free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    listener = Bus("again", config("peer", [endpoint], []))
+    listener = Bus("again", config("peer", [endpoint], []), auth.load())
     seen: Counter[str] = Counter()
     try:
         listener.subscribe("cosim/again/**", lambda key, payload: seen.update([key.split("/", 2)[2]]))

@@ -1,0 +1,193 @@
+"""Run keys: only the processes of a run can speak in it.
+
+Every run has a secret of 32 random bytes. Each message a process puts carries, in its Zenoh
+attachment, a seal: the sender's random id, a sequence number, the send time and an HMAC-SHA256
+(truncated to 128 bits) over all of these, the key expression and the payload. A receiver opens
+the seal before anything else sees the message (the algorithm, the recorder's tap, a queue), and
+refuses a message without one, with a bad MAC, older or newer than ``WINDOW_S``, or whose sequence
+number is not above the last one seen from that sender on that key (a replay). Liveliness tokens
+carry no payload, so their key carries the MAC instead (``.../alive/<instance>/<tag>``).
+
+The same secret also derives the Zenoh user/password of the run's sessions (``zenoh_credentials``):
+a process without the key cannot open a link to one of the run's processes at all, so it can
+neither read the run's traffic nor flood its receive queues. docs/protocol.md says why both.
+
+Where the key comes from (:func:`load`): ``COSIM_KEY_FD`` (a pipe `cosim launch` hands its
+children: never on a command line, never in a file), else ``COSIM_KEY_FILE`` (made by `cosim key
+FILE`, mode 0600; a compose secret), else the run refuses to start unless ``COSIM_INSECURE=1``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import itertools
+import os
+import secrets
+import stat
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+
+KEY_BYTES = 32
+MAC_BYTES = 16
+WINDOW_S = 120.0  # a sealed message older or newer than this (clock of the sender) is refused
+MAX_SENDERS = 4096  # replay table entries (only senders with valid MACs get one)
+_HEADER = struct.Struct("<B8sQq")  # version, sender id, sequence number, send time (ns since the epoch)
+_VERSION = 1
+SEAL_BYTES = _HEADER.size + MAC_BYTES
+
+
+class RunKeyError(ValueError):
+    """No usable run key: one line, exit code 2."""
+
+
+def new_key() -> bytes:
+    return secrets.token_bytes(KEY_BYTES)
+
+
+def parse(text: bytes, where: str) -> bytes:
+    """A key as written by :func:`write` (hex), from the file or pipe ``where``."""
+    try:
+        key = bytes.fromhex(text.decode("ascii").strip())
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) < KEY_BYTES:
+        raise RunKeyError(f"{where}: expected a run key of {KEY_BYTES} bytes in hex ({2 * KEY_BYTES} characters), "
+                        f"as `cosim key FILE` writes it")
+    return key
+
+
+def write(path: Path, key: bytes) -> None:
+    """A key file readable by its owner only, created that way (no window where it is not)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key.hex() + "\n")
+
+
+def load(environ: dict[str, str] | None = None) -> bytes | None:
+    """This process's run key, or None when the user chose ``COSIM_INSECURE=1`` and gave none."""
+    env = os.environ if environ is None else environ
+    fd_text = env.get("COSIM_KEY_FD", "").strip()
+    if fd_text:
+        if not fd_text.isdigit():
+            raise RunKeyError(f"COSIM_KEY_FD = {fd_text!r}: expected the number of an open pipe")
+        try:
+            with os.fdopen(int(fd_text), "rb") as pipe:
+                data = pipe.read(4096)
+        except OSError as exc:
+            raise RunKeyError(f"COSIM_KEY_FD = {fd_text}: cannot read the run key ({exc.strerror})") from None
+        # the pipe is read once: our own children get no key from it
+        if environ is None:
+            os.environ.pop("COSIM_KEY_FD", None)
+        return parse(data, f"COSIM_KEY_FD = {fd_text}")
+    path = env.get("COSIM_KEY_FILE", "").strip()
+    if path:
+        try:
+            data = Path(path).read_bytes()[:4096]
+            mode = os.stat(path).st_mode
+        except OSError as exc:
+            raise RunKeyError(f"COSIM_KEY_FILE = {path!r}: cannot read it ({exc.strerror})") from None
+        if mode & (stat.S_IRWXG | stat.S_IRWXO) and not Path("/.dockerenv").exists():
+            print(f"warning: COSIM_KEY_FILE = {path!r} can be read by other users (mode {stat.S_IMODE(mode):o}); "
+                  f"chmod 600 it", file=sys.stderr)
+        return parse(data, f"COSIM_KEY_FILE = {path!r}")
+    insecure = env.get("COSIM_INSECURE", "").strip().lower()
+    if insecure not in ("", "0", "1", "false", "true", "no", "yes"):
+        raise RunKeyError(f"COSIM_INSECURE = {insecure!r}: expected 1 or 0 (true/false, yes/no)")
+    if insecure in ("1", "true", "yes"):
+        return None
+    raise RunKeyError("no run key: set COSIM_KEY_FILE to a file made by `cosim key FILE` (the same file for every "
+                    "process of the run), or COSIM_INSECURE=1 to let anyone on the network take part")
+
+
+def zenoh_credentials(key: bytes) -> tuple[str, str]:
+    """The Zenoh user and password every session of the run uses (derived: the key never leaves)."""
+    return "cosim", hmac.digest(key, b"cosim zenoh usrpwd", "sha256").hex()
+
+
+def token_tag(key: bytes | None, logical: str) -> str:
+    """The MAC that makes a liveliness token ``logical`` (``cosim/<run>/<name>/alive/<instance>``) count."""
+    if key is None:
+        return "open"
+    return hmac.digest(key, b"alive\0" + logical.encode(), "sha256")[:MAC_BYTES].hex()
+
+
+class Sealer:
+    """Seals what one process (one Zenoh session) puts: one sequence per key, from 1."""
+
+    def __init__(self, key: bytes) -> None:
+        self._key = key
+        self.sender_id = secrets.token_bytes(8)
+        self._seqs: dict[bytes, itertools.count[int]] = {}
+
+    def seal(self, key_expr: bytes, payload: bytes) -> bytes:
+        seqs = self._seqs.get(key_expr) or self._seqs.setdefault(key_expr, itertools.count(1))
+        header = _HEADER.pack(_VERSION, self.sender_id, next(seqs), time.time_ns())  # next(): atomic under the GIL
+        return header + hmac.digest(self._key, header + key_expr + b"\0" + payload, "sha256")[:MAC_BYTES]
+
+
+class _Slot:
+    __slots__ = ("next", "held")
+
+    def __init__(self) -> None:
+        self.next = 1
+        self.held: dict[int, bytes] = {}
+
+
+class Opener:
+    """Opens the seals of what one process receives, and hands each sender's messages on one key
+    over once each and in the order they were sent. A stranger who can read the traffic can
+    replay a sealed message, and a replay can overtake the original (it comes on another link):
+    a copy seen before is refused, and one that arrives ahead of its predecessors waits for them
+    (``HOLD`` at most: past that, the gap is taken as a start missed by a late subscriber)."""
+
+    HOLD = 32
+
+    def __init__(self, key: bytes, own: Sealer) -> None:
+        self._key = key
+        self._own = own.sender_id  # this process never receives its own messages but from a replay
+        self._slots: dict[tuple[bytes, str], _Slot] = {}
+        self._lock = threading.Lock()  # Zenoh delivers each link's messages on a thread of its own
+
+    def open(self, key_expr: str, payload: bytes, seal: bytes | None) -> tuple[str | None, list[bytes]]:
+        """(None, the payloads now due, in order) if the message is the run's own, else (why it is refused, [])."""
+        if seal is None or len(seal) != SEAL_BYTES:
+            return ("no seal (sent without the run key)" if seal is None else "malformed seal"), []
+        header, mac = seal[:_HEADER.size], seal[_HEADER.size:]
+        expected = hmac.digest(self._key, header + key_expr.encode() + b"\0" + payload, "sha256")[:MAC_BYTES]
+        if not hmac.compare_digest(mac, expected):
+            return "bad MAC (not sealed with the run key, or altered)", []
+        version, sender, seq, sent_ns = _HEADER.unpack(header)
+        if version != _VERSION:
+            return "another seal version", []
+        age_s = (time.time_ns() - sent_ns) / 1e9
+        if abs(age_s) > WINDOW_S:
+            return f"sent more than {WINDOW_S:g} s from now by its clock (a replay, or clocks apart)", []
+        if sender == self._own:
+            return "this process's own message, sent back (a replay)", []
+        with self._lock:
+            slot = self._slots.get((sender, key_expr))
+            if slot is None:
+                if len(self._slots) >= MAX_SENDERS:
+                    return "too many senders", []
+                slot = self._slots[(sender, key_expr)] = _Slot()
+            if seq < slot.next or seq in slot.held:
+                return "seen before (a replay)", []
+            slot.held[seq] = payload
+            if seq != slot.next and len(slot.held) <= self.HOLD:
+                return None, []
+            if seq != slot.next:
+                slot.next = min(slot.held)
+            due = []
+            while slot.next in slot.held:
+                due.append(slot.held.pop(slot.next))
+                slot.next += 1
+            return None, due
+
+
+def fingerprint(key: bytes) -> str:
+    """A short public name of a key (logs, summaries): says which key, reveals nothing of it."""
+    return hashlib.sha256(b"cosim key id\0" + key).hexdigest()[:12]

@@ -1,0 +1,178 @@
+"""Only the run's own processes can speak in it (cosim.auth), tried with a real rogue process.
+
+The rogue (tests/rogue.py) holds no key. With the default settings it cannot even link to the
+run's processes (Zenoh user/password derived from the key). With that door opened on purpose
+(``COSIM_ZENOH_AUTH=0``) it reads all traffic and attacks every message kind; the seals alone must
+then hold: the run ends ``ok``, bit-identical to the in-process run, and its summary counts what
+was refused and says it was attacked.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from test_distributed import SHORT, Procs, assert_identical, in_process, wait_all, wait_for
+
+from cosim import auth
+from cosim.transport import ConfigError, free_port, process_config
+
+ROGUE = Path(__file__).with_name("rogue.py")
+SETS = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.2")
+
+
+@pytest.fixture
+def procs(tmp_path: Path) -> Iterator[Procs]:
+    p = Procs(tmp_path)
+    yield p
+    p.cleanup()
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
+
+
+def _attacked_run(procs: Procs, tmp_path: Path, run: str, sets: tuple[str, ...], seconds: float,
+                  ) -> tuple[dict[str, subprocess.Popen[bytes]], subprocess.Popen[bytes], Path, list[float]]:
+    """Master first, then the rogue (linked before anyone announces), then the participants."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    sargs = [x for kv in sets for x in ("--set", kv)]
+    master = procs.start("master", "-m", "master_node", str(SHORT), "--out", str(out), "--run", run, "--listen",
+                         endpoint, "--quiet", *sargs)
+    rogue = procs.start("rogue", str(ROGUE), run, endpoint, str(seconds), str(SHORT))
+    wait_for(lambda: "linked" in procs.log("rogue"), 30, "the rogue to try to link")
+    own = f"tcp/127.0.0.1:{free_port()}"
+    ps = {"master": master,
+          "robot": procs.start("robot", "-m", "robot_node", "--run", run, "--connect", endpoint, "--listen", own),
+          "workpiece": procs.start("workpiece", "-m", "workpiece_node", "--run", run, "--connect", endpoint,
+                                   "--connect", own)}
+    rss: list[float] = []  # the master's resident memory: when it first steps, and its peak after
+    deadline = time.monotonic() + 240
+    while master.poll() is None and time.monotonic() < deadline:
+        if rss or (out / "timeseries.npy").exists():
+            now = _rss_mb(master.pid)
+            rss = [now] if not rss else [rss[0], max(rss[-1], now)]
+        time.sleep(0.05)
+    return ps, rogue, out, rss
+
+
+def test_a_stranger_without_the_key_cannot_link_to_the_run(procs: Procs, tmp_path: Path) -> None:
+    sets = ("cosim.scheme=jacobi", "cosim.macro_step_s=1e-4", "scenario.duration_s=0.2")
+    ps, rogue, out, _ = _attacked_run(procs, tmp_path, "door", sets, 3.0)
+    assert wait_all(ps, 120) == {"master": 0, "robot": 0, "workpiece": 0}
+    rogue.wait(timeout=30)
+    assert "linked 0" in procs.log("rogue"), procs.log("rogue")[-500:]
+    assert_identical(out, in_process(tmp_path, *sets))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["authenticated"] and not summary["attacked"]
+
+
+def test_every_forged_replayed_or_flooded_message_is_refused(procs: Procs, tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """Forged init, start, outputs, stop and error; announcing as the workpiece first; squatted
+    liveliness tokens; every sealed message replayed; 1 MB announcements mid-run. None counts."""
+    monkeypatch.setenv("COSIM_ZENOH_AUTH", "0")  # the rogue may link: only the seals stand in its way
+    ps, rogue, out, rss = _attacked_run(procs, tmp_path, "siege", SETS, 60.0)
+    codes = wait_all(ps, 120)
+    rogue.kill()
+    rogue.wait(timeout=30)
+    assert codes == {"master": 0, "robot": 0, "workpiece": 0}, procs.log("master")[-2000:]
+    assert "linked 1" in procs.log("rogue") or "linked 2" in procs.log("rogue") or "linked 3" in procs.log("rogue")
+    assert_identical(out, in_process(tmp_path, *SETS))  # a 500 kg robot or a forged force would show
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["attacked"] is True
+    refused = summary["refused"]
+    master_kinds = " ".join(refused["master"])
+    for kind in ("announce from 'workpiece'", "announce from 'robot'", "alive-token from 'workpiece'"):
+        assert kind in master_kinds, refused["master"]
+    for name in ("robot", "workpiece"):
+        assert refused[name] > 0  # each participant refused the rogue's init/start/stop/outputs/replays
+        assert summary["participants"][name]["bye"]["rejected"] == 0  # nothing unsealed got as far as decoding
+    # nothing a stranger sends grows the master: ~300 MB of announcements went by
+    assert len(rss) == 2 and rss[1] - rss[0] < 100, rss
+    for name in ("robot", "workpiece"):
+        log = procs.log(name)
+        assert "another 'workpiece'" not in log and "Traceback" not in log
+
+
+def test_without_a_key_a_node_refuses_to_start_unless_told_insecure(tmp_path: Path) -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COSIM_")}
+    for cmd in (["-m", "robot_node"], ["-m", "master_node", str(SHORT), "--out", str(tmp_path / "o")],
+                ["-m", "cosim.cli", "router"], ["-m", "cosim.cli", "record", "--run", "r", "--out",
+                                                str(tmp_path / "r.mcap")]):
+        proc = subprocess.run([sys.executable, *cmd], env=env, capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2, (cmd, proc.stderr)
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and "no run key: set COSIM_KEY_FILE" in lines[0], proc.stderr
+    assert not (tmp_path / "o").exists() and not (tmp_path / "r.mcap").exists()
+    bad = tmp_path / "bad.key"
+    bad.write_text("abc\n")
+    proc = subprocess.run([sys.executable, "-m", "robot_node"], env=dict(env, COSIM_KEY_FILE=str(bad)),
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "expected a run key of 32 bytes" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "robot_node", "--init-timeout", "0.5"],
+                          env=dict(env, COSIM_INSECURE="1"), capture_output=True, text=True, timeout=60)
+    assert "no run key" not in proc.stderr  # it started (and found nobody)
+
+
+def test_cosim_key_writes_an_owner_only_file_once(tmp_path: Path) -> None:
+    path = tmp_path / "k"
+    proc = subprocess.run([sys.executable, "-m", "cosim.cli", "key", str(path)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    assert len(auth.parse(path.read_bytes(), "k")) == auth.KEY_BYTES
+    again = subprocess.run([sys.executable, "-m", "cosim.cli", "key", str(path)], capture_output=True, text=True,
+                           timeout=60)
+    assert again.returncode == 2 and "exists already" in again.stderr
+
+
+def test_launch_hands_its_children_a_fresh_key_through_a_pipe(tmp_path: Path) -> None:
+    """Not in argv, not in the environment, not in a file: a pipe per child."""
+    psutil = pytest.importorskip("psutil")
+    env = {k: v for k, v in os.environ.items() if k != "COSIM_KEY_FILE"}
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet", "--no-record",
+           "--set", "scenario.duration_s=0.45", "--set", "cosim.macro_step_s=1e-5"]
+    launch = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        wait_for(lambda: len(psutil.Process(launch.pid).children()) == 3, 60, "three children")
+        time.sleep(1.0)
+        for child in psutil.Process(launch.pid).children():
+            environ = child.environ()
+            assert "COSIM_KEY_FILE" not in environ and environ.get("COSIM_KEY_FD", "").isdigit()
+            for text in [*child.cmdline(), *environ.values()]:
+                assert not any(len(w) >= 64 and set(w) <= set("0123456789abcdef") for w in text.split()), text
+        assert launch.wait(timeout=240) == 0, launch.stderr.read() if launch.stderr else ""
+    finally:
+        if launch.poll() is None:
+            os.killpg(launch.pid, 9)
+        launch.wait(timeout=10)
+        if launch.stderr:
+            launch.stderr.close()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["authenticated"] and summary["key_id"]
+
+
+def test_with_tls_no_node_opens_a_plain_listener(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    ca = tmp_path / "ca.pem"
+    ca.write_text("-")
+    monkeypatch.setenv("COSIM_TLS_CA", str(ca))
+    conf = json.loads(str(process_config("peer", None, ["tls/router:7447"])))
+    assert conf["listen"]["endpoints"] == []  # no certificate of its own: no listener at all
+    with pytest.raises(ConfigError, match="with TLS every endpoint must be tls/"):
+        process_config("peer", ["tcp/127.0.0.1:7448"], ["tls/router:7447"])
