@@ -1,8 +1,9 @@
 """Run keys: only the processes of a run can speak in it.
 
 Every run has a secret of 32 random bytes. Each message a process puts carries, in its Zenoh
-attachment, a seal: the sender's random id, a sequence number, the send time and an HMAC-SHA256
-(truncated to 128 bits) over all of these, the key expression and the payload. A receiver opens
+attachment, a seal: the sender's random id, a sequence number (per key), the send time and a MAC
+over all of these, the key expression and the payload: keyed BLAKE2b with a 128-bit tag (RFC 7693;
+a MAC by construction, and 1 us a message here against 5.5 us for HMAC-SHA256 in Python). A receiver opens
 the seal before anything else sees the message (the algorithm, the recorder's tap, a queue), and
 refuses a message without one, with a bad MAC, older or newer than ``WINDOW_S``, or whose sequence
 number is not above the last one seen from that sender on that key (a replay). Liveliness tokens
@@ -30,6 +31,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 KEY_BYTES = 32
 MAC_BYTES = 16
@@ -103,30 +105,55 @@ def load(environ: dict[str, str] | None = None) -> bytes | None:
                     "process of the run), or COSIM_INSECURE=1 to let anyone on the network take part")
 
 
+def _mac(key: bytes, purpose: bytes, data: bytes = b"") -> Any:
+    """Keyed BLAKE2b, one domain per purpose (``person``): a tag for one use is no tag for another."""
+    return hashlib.blake2b(data, key=key, digest_size=MAC_BYTES, person=purpose)
+
+
 def zenoh_credentials(key: bytes) -> tuple[str, str]:
     """The Zenoh user and password every session of the run uses (derived: the key never leaves)."""
-    return "cosim", hmac.digest(key, b"cosim zenoh usrpwd", "sha256").hex()
+    return "cosim", _mac(key, b"cosim-usrpwd").hexdigest()
 
 
 def token_tag(key: bytes | None, logical: str) -> str:
     """The MAC that makes a liveliness token ``logical`` (``cosim/<run>/<name>/alive/<instance>``) count."""
     if key is None:
         return "open"
-    return hmac.digest(key, b"alive\0" + logical.encode(), "sha256")[:MAC_BYTES].hex()
+    return str(_mac(key, b"cosim-alive", logical.encode()).hexdigest())
+
+
+class _Keyed:
+    """Per key expression: the MAC's state after the key expression (copied for each message)."""
+
+    def __init__(self, key: bytes, limit: int) -> None:
+        self._key = key
+        self._limit = limit
+        self._bases: dict[bytes, Any] = {}
+
+    def mac(self, key_expr: bytes, header: bytes, payload: bytes) -> bytes:
+        base = self._bases.get(key_expr)
+        if base is None:
+            base = _mac(self._key, b"cosim-seal", key_expr + b"\0")
+            if len(self._bases) < self._limit:
+                self._bases[key_expr] = base
+        h = base.copy()
+        h.update(header)
+        h.update(payload)
+        return bytes(h.digest())
 
 
 class Sealer:
     """Seals what one process (one Zenoh session) puts: one sequence per key, from 1."""
 
     def __init__(self, key: bytes) -> None:
-        self._key = key
+        self._macs = _Keyed(key, MAX_SENDERS)
         self.sender_id = secrets.token_bytes(8)
         self._seqs: dict[bytes, itertools.count[int]] = {}
 
     def seal(self, key_expr: bytes, payload: bytes) -> bytes:
         seqs = self._seqs.get(key_expr) or self._seqs.setdefault(key_expr, itertools.count(1))
         header = _HEADER.pack(_VERSION, self.sender_id, next(seqs), time.time_ns())  # next(): atomic under the GIL
-        return header + hmac.digest(self._key, header + key_expr + b"\0" + payload, "sha256")[:MAC_BYTES]
+        return header + self._macs.mac(key_expr, header, payload)
 
 
 class _Slot:
@@ -147,7 +174,7 @@ class Opener:
     HOLD = 32
 
     def __init__(self, key: bytes, own: Sealer) -> None:
-        self._key = key
+        self._macs = _Keyed(key, 256)  # the keys this process hears on are few; strangers' are not cached
         self._own = own.sender_id  # this process never receives its own messages but from a replay
         self._slots: dict[tuple[bytes, str], _Slot] = {}
         self._lock = threading.Lock()  # Zenoh delivers each link's messages on a thread of its own
@@ -157,8 +184,7 @@ class Opener:
         if seal is None or len(seal) != SEAL_BYTES:
             return ("no seal (sent without the run key)" if seal is None else "malformed seal"), []
         header, mac = seal[:_HEADER.size], seal[_HEADER.size:]
-        expected = hmac.digest(self._key, header + key_expr.encode() + b"\0" + payload, "sha256")[:MAC_BYTES]
-        if not hmac.compare_digest(mac, expected):
+        if not hmac.compare_digest(mac, self._macs.mac(key_expr.encode(), header, payload)):
             return "bad MAC (not sealed with the run key, or altered)", []
         version, sender, seq, sent_ns = _HEADER.unpack(header)
         if version != _VERSION:
@@ -190,4 +216,4 @@ class Opener:
 
 def fingerprint(key: bytes) -> str:
     """A short public name of a key (logs, summaries): says which key, reveals nothing of it."""
-    return hashlib.sha256(b"cosim key id\0" + key).hexdigest()[:12]
+    return str(_mac(key, b"cosim-key-id").hexdigest()[:12])
