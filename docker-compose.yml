@@ -20,9 +20,12 @@ x-image: &image
       WITH_VIEWER: ${COSIM_WITH_VIEWER:-0}
   init: true
   restart: "no"
+  # the run's key (cosim auth): every service reads it from /run/secrets/cosim_key
+  secrets: [cosim_key]
 
 x-zenoh-env: &zenoh-env
   COSIM_RUN: ${COSIM_RUN:-demo}
+  COSIM_KEY_FILE: /run/secrets/cosim_key
   COSIM_LEASE_S: ${COSIM_LEASE_S:-3}
   COSIM_TLS_CA: ${COSIM_TLS_CA:-}
   COSIM_TLS_CERT: ${COSIM_TLS_CERT:-}
@@ -100,3 +103,9 @@ services:
         condition: service_healthy
       workpiece:
         condition: service_healthy
+
+secrets:
+  cosim_key:
+    # made once with `cosim key runs/run.key` (readable by the image's user, uid 1000); COSIM_KEY
+    # names another file
+    file: ${COSIM_KEY:-./runs/run.key}

@@ -73,6 +73,29 @@ def overheads(repeats: int, duration: float) -> list[dict[str, float]]:
     return rows
 
 
+def auth_cost(repeats: int, duration: float) -> list[dict]:
+    """Per scheme: the distributed macro step of an authenticated run (a key, the default) and of
+    an open one (``COSIM_INSECURE=1``), interleaved, paper scenario at h = 1e-4 s, recording on."""
+    rows = []
+    saved = {k: os.environ.pop(k) for k in ("COSIM_KEY_FILE", "COSIM_INSECURE") if k in os.environ}
+    try:
+        for scheme in ("jacobi", "iterative"):
+            times: dict[str, list[float]] = {"open": [], "authenticated": []}
+            for _ in range(repeats):
+                os.environ["COSIM_INSECURE"] = "1"
+                times["open"].append(distributed(scheme, 1e-4, duration, scenario=PAPER)["per_step_us"])
+                del os.environ["COSIM_INSECURE"]
+                times["authenticated"].append(distributed(scheme, 1e-4, duration, scenario=PAPER)["per_step_us"])
+                print(f"auth {scheme}: {times}", file=sys.stderr, flush=True)
+            med = {k: statistics.median(v) for k, v in times.items()}
+            rows.append({"scheme": scheme, "runs_us": times, "median_us": med,
+                         "cost_pct": 100 * (med["authenticated"] / med["open"] - 1)})
+    finally:
+        os.environ.pop("COSIM_INSECURE", None)
+        os.environ.update(saved)
+    return rows
+
+
 HOPS = {"jacobi": 1, "gauss-seidel": 2, "iterative": 2, "parallel-iterative": 1}  # per iteration (docs/protocol.md)
 FLOOR = {1: "direct-1hop", 2: "direct-2hop"}
 
@@ -139,7 +162,20 @@ def main() -> int:
                     help="re-measure the whole-command targets only, into the existing --out file")
     ap.add_argument("--only-overheads", action="store_true",
                     help="re-measure the observer overheads only, into the existing --out file")
+    ap.add_argument("--only-auth", action="store_true",
+                    help="re-measure the cost of authentication only, into the existing --out file")
     args = ap.parse_args()
+    if args.only_auth:
+        os.environ.setdefault("COSIM_LOWLATENCY", "1")
+        res = json.loads(args.out.read_text(encoding="utf-8"))
+        res["auth"] = auth_cost(args.repeats, 2.0)
+        res["auth_date"] = datetime.now(UTC).isoformat()
+        res["command"] += f"; authentication cost measured with --only-auth --repeats {args.repeats} on " \
+                          f"{res['auth_date'][:10]}"
+        res["markdown"] = table(res)
+        print(res["markdown"])
+        args.out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+        return 0
     if args.only_floor:
         os.environ.setdefault("COSIM_LOWLATENCY", "1")
         res = json.loads(args.out.read_text(encoding="utf-8"))
@@ -209,6 +245,7 @@ def main() -> int:
             res["distributed"].append(d)
             print(f"distributed {scheme} h={h:g}: {d['per_step_us']:.0f} us/step", file=sys.stderr, flush=True)
     res["overheads"] = overheads(1 if args.quick else args.repeats, 0.45 * (0.5 if args.quick else 1.0))
+    res["auth"] = auth_cost(1 if args.quick else args.repeats, 0.2 if args.quick else 2.0)
     res["bench_wall_s"] = time.perf_counter() - started
     res["markdown"] = table(res)
     print(res["markdown"])
@@ -244,6 +281,11 @@ def table(res: dict) -> str:
         lines.append(f"| {r['scheme']} | {r['hops_per_iteration']} | {r['iterations']:.2f} | {r['per_step_us']:.0f} | "
                      f"{r['floor_us']:.0f} | {r['ratio']:.2f} | {r['critical_models_us']:.0f} | "
                      f"{r['ratio_without_models']:.2f} |")
+    if res.get("auth"):
+        lines += ["", "Authentication (every message sealed and opened, `docs/protocol.md` \"Trust\"), per macro step "
+                      "against an open run (`COSIM_INSECURE=1`), interleaved, paper scenario at 1e-4 s for 2 s: "
+                      + "; ".join(f"{a['scheme']} {a['median_us']['authenticated']:.0f} against "
+                                  f"{a['median_us']['open']:.0f} us ({a['cost_pct']:+.1f} %)" for a in res["auth"])]
     if res.get("peers"):
         lines += ["", "Other co-simulation middleware, the same exchange (two participants, one exchange per step, "
                       "loopback): " + "; ".join(f"{p['pattern']} {p['median_us']:.0f} us/step" for p in res["peers"])]

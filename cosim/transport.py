@@ -3,9 +3,11 @@
 Key expressions are namespaced by run id, so several co-simulations can share one Zenoh network
 without seeing each other::
 
-    cosim/<run>/<participant>/<message>          announce, init, ready, step, result, bye, error
-    cosim/<run>/master/stop
-    cosim/<run>/<participant>/alive/<instance>   liveliness token of each process
+    cosim/<run>/<participant>/<message>                announce, init, ready, start, output, results, bye, error
+    cosim/<run>/master/grant|stop
+    cosim/<run>/<participant>/alive/<instance>/<tag>   liveliness token of each process (tag: cosim.auth)
+
+With a run key (cosim.auth) every put is sealed and every sample opened before anyone sees it.
 
 Defaults keep every process on loopback: peer mode, multicast scouting off, the master listening
 on ``tcp/127.0.0.1:7447`` and the participants connecting to it. ``--listen``/``--connect`` (or

@@ -70,10 +70,18 @@ def compose(file: Path | list[Path], *args: str, env: dict[str, str] | None = No
 
 
 def resolved_services(**env: str) -> dict[str, Any]:
-    """The services of docker-compose.yml as Compose resolves them (variables interpolated)."""
-    proc = compose(COMPOSE_FILE, "config", "--format", "json", env=compose_env(**env))
+    """The services of docker-compose.yml as Compose resolves them (variables interpolated), the
+    run key being the tests' (conftest.py); each service's ``_secrets``: where each of its secrets
+    is mounted -> the file on the host."""
+    proc = compose(COMPOSE_FILE, "config", "--format", "json",
+                   env=compose_env(**{"COSIM_KEY": os.environ["COSIM_KEY_FILE"], **env}))
     assert proc.returncode == 0, proc.stderr
-    return json.loads(proc.stdout)["services"]
+    resolved = json.loads(proc.stdout)
+    files = {name: s["file"] for name, s in (resolved.get("secrets") or {}).items()}
+    for svc in resolved["services"].values():
+        svc["_secrets"] = {s.get("target") or f"/run/secrets/{s['source']}": files[s["source"]]
+                           for s in svc.get("secrets") or []}
+    return resolved["services"]
 
 
 def test_compose_file_is_valid() -> None:
@@ -274,7 +282,7 @@ def service_process(svc: dict[str, Any], argv: list[str]) -> tuple[list[str], di
         for vol in svc.get("volumes") or []:
             if vol["type"] == "bind" and value is not None and value.startswith(vol["target"]):
                 value = vol["source"] + value[len(vol["target"]):]
-        env[key] = value or ""
+        env[key] = svc.get("_secrets", {}).get(value, value) or ""
     return cmd, env
 
 
@@ -478,7 +486,7 @@ def make_certificates(d: Path) -> dict[str, Path]:
 def test_tls_run_on_loopback(warm: None, tmp_path: Path) -> None:
     certs = make_certificates(tmp_path)
     endpoint = f"tls/127.0.0.1:{free_port()}"
-    base = {k: v for k, v in os.environ.items() if not k.startswith("COSIM_")}
+    base = {k: v for k, v in os.environ.items() if not k.startswith("COSIM_") or k == "COSIM_KEY_FILE"}
     node_env = {**base, "PYTHONUNBUFFERED": "1", "COSIM_RUN": "tls", "COSIM_MODE": "client",
                 "COSIM_CONNECT": endpoint, "COSIM_TLS_CA": str(certs["ca"])}
     router_env = {**base, "COSIM_LISTEN": endpoint, "COSIM_TLS_CA": str(certs["ca"]),
