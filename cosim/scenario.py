@@ -27,94 +27,129 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class Field:
-    """One scenario key: its type, the range it must lie in, and its default if optional."""
+    """One scenario key: its type, the range it must lie in, and its default if optional.
+
+    Every number has a range (``lo``/``hi``, each end open or closed): physical where physics
+    gives one (a damping ratio below 1), else practical, wide enough for any milling set-up a
+    researcher would simulate and narrow enough that no value makes a run allocate gigabytes or
+    loop for days (further bounds on combinations are in :func:`_derived_checks`)."""
 
     kind: str  # "float", "int", "str", "bool", "vec3" (3 floats), "floats" (list of floats)
-    check: str = "any"  # "positive", "nonneg", "fraction" (0 <= v < 1), "angle" (0 <= v < 90),
-    # "relaxation" (0 < v <= 1), "order" (0, 1 or 2)
+    lo: float = -math.inf
+    hi: float = math.inf
     default: Any = _REQUIRED
     choices: tuple[str, ...] = ()
     doc: str = ""
+    unit: str = ""
+    lo_open: bool = False  # True: lo itself is outside the range
+    hi_open: bool = False
+
+    def range_text(self) -> str:
+        lo, hi = _num(self.lo), _num(self.hi)
+        text = f"{'(' if self.lo_open else '['}{lo}, {hi}{')' if self.hi_open else ']'}"
+        return f"{text} {self.unit}" if self.unit else text
 
 
-def _f(check: str = "positive", default: Any = _REQUIRED, doc: str = "") -> Field:
-    return Field("float", check, default, doc=doc)
+def _num(v: float) -> str:
+    return str(int(v)) if float(v).is_integer() and abs(v) < 1e6 else f"{v:g}"
 
 
-def _v3(check: str = "positive", doc: str = "") -> Field:
-    return Field("vec3", check, doc=doc)
+def _f(lo: float, hi: float, unit: str, default: Any = _REQUIRED, doc: str = "", lo_open: bool = True,
+       hi_open: bool = False, kind: str = "float") -> Field:
+    """A number; by default in (lo, hi]: most quantities are strictly positive."""
+    return Field(kind, lo, hi, default, doc=doc, unit=unit, lo_open=lo_open, hi_open=hi_open)
+
+
+def _v3(lo: float, hi: float, unit: str, doc: str = "", lo_open: bool = True, hi_open: bool = False) -> Field:
+    return _f(lo, hi, unit, doc=doc, lo_open=lo_open, hi_open=hi_open, kind="vec3")
+
+
+def _int(lo: int, hi: int, default: Any = _REQUIRED, doc: str = "") -> Field:
+    return Field("int", lo, hi, default, doc=doc)
+
+
+def _ratio(doc: str = "") -> Field:
+    return _v3(0, 1, "", doc, lo_open=False, hi_open=True)  # damping ratio: underdamped, [0, 1)
 
 
 SCHEMES = ("jacobi", "gauss-seidel", "iterative", "parallel-iterative")
 ACCELERATIONS = ("none", "constant", "aitken", "iqn-ils")
+STIFFNESS = (0, 1e8, "N/mm")  # a compliant fixture to a carbide shank and beyond
+MAX_MICRO_STEPS = 10_000_000  # 100 s at 1e-5 s: 1.9 GB of timeseries.npy for cosim mono (192 B a row)
+MAX_MICRO_PER_MACRO = 100_000
+MAX_HISTORY_MB = 256.0  # the workpiece's chip history (workpiece_node.cutting.Cutter's rings)
 
 SPEC: dict[str, dict[str, Field]] = {
     "scenario": {
         "name": Field("str", doc="short identifier used in file names and reports"),
         "description": Field("str", default="", doc="free text"),
-        "duration_s": _f(doc="simulated time"),
-        "micro_step_s": _f(doc="fixed integration step of every subsystem and of the monolithic reference"),
+        "duration_s": _f(0, 3600, "s", doc="simulated time"),
+        "micro_step_s": _f(1e-8, 1e-3, "s", lo_open=False,
+                           doc="fixed integration step of every subsystem and of the monolithic reference"),
     },
     "robot": {
-        "mass_kg": _f(doc="robot point mass (half the tool mass is added to it)"),
-        "stiffness_N_mm": _v3(doc="Cartesian stiffness to the commanded base, x/y/z"),
-        "damping_ratio": _v3("fraction", doc="modal damping ratio per axis"),
+        "mass_kg": _f(0, 1e5, "kg", doc="robot point mass (half the tool mass is added to it)"),
+        "stiffness_N_mm": _v3(*STIFFNESS, doc="Cartesian stiffness to the commanded base, x/y/z"),
+        "damping_ratio": _ratio("modal damping ratio per axis"),
     },
     "tool": {
-        "diameter_mm": _f(),
-        "flutes": Field("int", "positive"),
-        "pitch_deg": Field("floats", "positive", doc="angle from each flute to the next; sums to 360"),
-        "helix_deg": Field("float", "angle"),
-        "flute_length_mm": _f(),
-        "mass_kg": _f(doc="not in the paper; half goes to the robot, half to the tool tip"),
-        "stiffness_N_mm": _v3(),
-        "damping_ratio": _v3("fraction"),
-        "runout_offset_um": _f("nonneg", 0.0, doc="offset of the tool axis from the spindle axis"),
-        "runout_angle_deg": _f("any", 0.0, doc="direction of the offset, from flute 1, against rotation"),
-        "slices": Field("int", "positive", doc="axial slices (layers) over the axial depth of cut"),
+        "diameter_mm": _f(0, 200, "mm"),
+        "flutes": _int(1, 32),
+        "pitch_deg": _f(0, 360, "degrees", kind="floats", doc="angle from each flute to the next; sums to 360"),
+        "helix_deg": _f(0, 90, "degrees", lo_open=False, hi_open=True),
+        "flute_length_mm": _f(0, 1000, "mm"),
+        "mass_kg": _f(0, 1000, "kg", doc="not in the paper; half goes to the robot, half to the tool tip"),
+        "stiffness_N_mm": _v3(*STIFFNESS),
+        "damping_ratio": _ratio(),
+        "runout_offset_um": _f(0, 1e5, "um", 0.0, lo_open=False, doc="offset of the tool axis from the spindle axis"),
+        "runout_angle_deg": _f(-360, 360, "degrees", 0.0, lo_open=False,
+                               doc="direction of the offset, from flute 1, against rotation"),
+        "slices": _int(1, 1000, doc="axial slices (layers) over the axial depth of cut"),
     },
     "workpiece": {
-        "mass_kg": _f(),
-        "stiffness_N_mm": _v3(),
-        "damping_ratio": _v3("fraction"),
-        "length_mm": _f(doc="extent along the feed (x)"),
-        "width_mm": _f(doc="extent along y, from the face the tool engages"),
+        "mass_kg": _f(0, 1e5, "kg"),
+        "stiffness_N_mm": _v3(*STIFFNESS),
+        "damping_ratio": _ratio(),
+        "length_mm": _f(0, 1e4, "mm", doc="extent along the feed (x)"),
+        "width_mm": _f(0, 1e4, "mm", doc="extent along y, from the face the tool engages"),
         "material": Field("str", default="", doc="label only"),
     },
     "cutting": {
-        "spindle_speed_rpm": _f(),
-        "axial_depth_mm": _f(),
-        "radial_depth_mm": _f(),
-        "feed_per_tooth_mm": _f(),
+        "spindle_speed_rpm": _f(1, 200_000, "rpm", lo_open=False),
+        "axial_depth_mm": _f(0, 1000, "mm"),
+        "radial_depth_mm": _f(0, 200, "mm"),
+        "feed_per_tooth_mm": _f(0, 10, "mm"),
         "mode": Field("str", choices=("up", "down")),
-        "Ktc_MPa": _f("nonneg"),
-        "Krc_MPa": _f("nonneg"),
-        "Kac_MPa": _f("nonneg"),
-        "Kte_N_mm": _f("nonneg", 0.0),
-        "Kre_N_mm": _f("nonneg", 0.0),
-        "Kae_N_mm": _f("nonneg", 0.0),
+        "Ktc_MPa": _f(0, 1e5, "MPa", lo_open=False),
+        "Krc_MPa": _f(0, 1e5, "MPa", lo_open=False),
+        "Kac_MPa": _f(0, 1e5, "MPa", lo_open=False),
+        "Kte_N_mm": _f(0, 1e4, "N/mm", 0.0, lo_open=False),
+        "Kre_N_mm": _f(0, 1e4, "N/mm", 0.0, lo_open=False),
+        "Kae_N_mm": _f(0, 1e4, "N/mm", 0.0, lo_open=False),
     },
     "trajectory": {
-        "start_x_mm": _f("any", doc="commanded base x at rest, relative to the workpiece's entry face"),
-        "start_time_s": _f("nonneg", doc="time the base starts to move"),
-        "ramp_time_s": _f(doc="duration of each triangular-acceleration ramp"),
-        "cruise_time_s": _f("nonneg", doc="time at the feed speed between the two ramps"),
+        "start_x_mm": _f(-1e4, 1e4, "mm", lo_open=False,
+                         doc="commanded base x at rest, relative to the workpiece's entry face"),
+        "start_time_s": _f(0, 3600, "s", lo_open=False, doc="time the base starts to move"),
+        "ramp_time_s": _f(0, 3600, "s", doc="duration of each triangular-acceleration ramp"),
+        "cruise_time_s": _f(0, 3600, "s", lo_open=False, doc="time at the feed speed between the two ramps"),
     },
     "cosim": {
-        "macro_step_s": _f(doc="communication step h, a whole multiple of the micro step"),
+        "macro_step_s": _f(1e-8, 1.0, "s", lo_open=False,
+                           doc="communication step h, a whole multiple of the micro step"),
         "scheme": Field("str", default="iterative", choices=SCHEMES),
         "first": Field("str", default="robot", choices=("robot", "workpiece"),
                        doc="who steps first in gauss-seidel and iterative"),
-        "extrapolation": Field("int", "order", default=1, doc="order of the input extrapolation for whoever steps first"),
+        "extrapolation": _int(0, 2, 1, doc="order of the input extrapolation for whoever steps first"),
         "acceleration": Field("str", default="none", choices=ACCELERATIONS, doc="iterative scheme only"),
-        "relaxation": _f("relaxation", 0.5, doc="constant relaxation factor; first factor of aitken and iqn-ils"),
-        "max_iterations": Field("int", "positive", default=20),
+        "relaxation": _f(0, 1, "", 0.5, doc="constant relaxation factor; first factor of aitken and iqn-ils"),
+        "max_iterations": _int(1, 1000, 20),
         "strict": Field("bool", default=False, doc="true: not converging within max_iterations is an error"),
-        "iqn_reuse": Field("int", "nonneg", default=0, doc="time steps whose secant pairs iqn-ils keeps"),
-        "abs_tol_position_m": _f(default=1e-12),
-        "abs_tol_velocity_m_s": _f(default=1e-9),
-        "abs_tol_force_N": _f(default=1e-6),
-        "rel_tol": _f(default=1e-10),
+        "iqn_reuse": _int(0, 100, 0, doc="time steps whose secant pairs iqn-ils keeps"),
+        "abs_tol_position_m": _f(0, 1e-3, "m", 1e-12),
+        "abs_tol_velocity_m_s": _f(0, 1.0, "m/s", 1e-9),
+        "abs_tol_force_N": _f(0, 100.0, "N", 1e-6),
+        "rel_tol": _f(0, 1.0, "", 1e-10),
     },
 }
 
@@ -182,7 +217,7 @@ def _bad(key: str, value: Any, expected: str) -> ScenarioError:
     return ScenarioError(f"{key} = {_fmt(value)}: expected {expected}")
 
 
-def _number(key: str, value: Any, check: str) -> float:
+def _number(key: str, value: Any, spec: Field) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise _bad(key, value, "a number")
     try:
@@ -190,17 +225,11 @@ def _number(key: str, value: Any, check: str) -> float:
     except OverflowError:
         raise _bad(key, value, "a finite number") from None
     if not math.isfinite(v):
-        raise _bad(key, value, "a finite number")
-    if check == "positive" and not v > 0:
-        raise _bad(key, value, "a positive number")
-    if check == "nonneg" and not v >= 0:
-        raise _bad(key, value, "a number >= 0")
-    if check == "fraction" and not 0 <= v < 1:
-        raise _bad(key, value, "a damping ratio in [0, 1)")
-    if check == "angle" and not 0 <= v < 90:
-        raise _bad(key, value, "an angle in [0, 90) degrees")
-    if check == "relaxation" and not 0 < v <= 1:
-        raise _bad(key, value, "a relaxation factor in (0, 1]")
+        raise _bad(key, value, f"a finite number in {spec.range_text()}")
+    below = v <= spec.lo if spec.lo_open else v < spec.lo
+    above = v >= spec.hi if spec.hi_open else v > spec.hi
+    if below or above:
+        raise _bad(key, value, f"a number in {spec.range_text()}")
     return v
 
 
@@ -216,24 +245,17 @@ def _check_field(key: str, spec: Field, value: Any) -> Any:
             raise _bad(key, value, "true or false")
         return value
     if spec.kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise _bad(key, value, "an integer")
-        if spec.check == "positive" and value < 1:
-            raise _bad(key, value, "a positive integer")
-        if spec.check == "nonneg" and value < 0:
-            raise _bad(key, value, "an integer >= 0")
-        if spec.check == "order" and value not in (0, 1, 2):
-            raise _bad(key, value, "an extrapolation order of 0, 1 or 2")
+        if isinstance(value, bool) or not isinstance(value, int) or not spec.lo <= value <= spec.hi:
+            raise _bad(key, value, f"an integer in {spec.range_text()}")
         return value
     if spec.kind == "float":
-        return _number(key, value, spec.check)
+        return _number(key, value, spec)
     if spec.kind in ("vec3", "floats"):
         if not isinstance(value, list) or (spec.kind == "vec3" and len(value) != 3) or not value:
             raise _bad(key, value, "a list of 3 numbers (x, y, z)" if spec.kind == "vec3" else "a list of numbers")
-        out = []
-        for i, item in enumerate(value):
-            out.append(_number(f"{key}[{i}]", item, spec.check))
-        return out
+        if len(value) > 64:
+            raise _bad(key, f"[{len(value)} numbers]", "at most 64")
+        return [_number(f"{key}[{i}]", item, spec) for i, item in enumerate(value)]
     raise AssertionError(spec.kind)
 
 
@@ -290,6 +312,38 @@ def _cross_checks(d: dict[str, dict[str, Any]]) -> None:
     ratio = macro / micro
     if not math.isfinite(ratio) or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
         raise _bad("cosim.macro_step_s", macro, f"a whole multiple of scenario.micro_step_s = {micro}")
+    _derived_checks(d)
+
+
+def _derived_checks(d: dict[str, dict[str, Any]]) -> None:
+    """Bounds on what legal values imply together: the run's length in steps and the memory the
+    workpiece's chip history takes, so that no combination allocates gigabytes or runs for days."""
+    sc, tool, macro = d["scenario"], d["tool"], d["cosim"]["macro_step_s"]
+    micro, duration = sc["micro_step_s"], sc["duration_s"]
+    steps = round(duration / micro)
+    if steps > MAX_MICRO_STEPS:
+        raise _bad("scenario.duration_s", duration, f"at most {MAX_MICRO_STEPS} micro steps of "
+                   f"scenario.micro_step_s = {micro} s, i.e. {MAX_MICRO_STEPS * micro:g} s (this is {steps:.3g} steps)")
+    per_macro = round(macro / micro)
+    if per_macro > MAX_MICRO_PER_MACRO:
+        raise _bad("cosim.macro_step_s", macro, f"at most {MAX_MICRO_PER_MACRO} micro steps of {micro} s "
+                   f"({MAX_MICRO_PER_MACRO * micro:g} s)")
+    if per_macro > steps:
+        raise _bad("cosim.macro_step_s", macro, f"at most the duration scenario.duration_s = {duration} s "
+                   f"(a run of at least one macro step)")
+    per_tooth = 60.0 / (d["cutting"]["spindle_speed_rpm"] * micro * tool["flutes"])
+    if per_tooth < 4:
+        raise _bad("scenario.micro_step_s", micro, f"at least 4 micro steps per tooth pass (cutting.spindle_speed_rpm "
+                   f"= {d['cutting']['spindle_speed_rpm']}, tool.flutes = {tool['flutes']} give {per_tooth:.3g})")
+    # as workpiece_node.cutting.Cutter sizes its rings: two revolutions behind, the search's
+    # margin and one macro step ahead, rounded up to a power of two; x and y per slice and flute
+    ring = 2 ** math.ceil(math.log2(2 * per_tooth * tool["flutes"] + 68 + per_macro))
+    mb = 16 * tool["slices"] * tool["flutes"] * ring / 1e6
+    if mb > MAX_HISTORY_MB:
+        raise ScenarioError(f"tool.slices = {tool['slices']}, tool.flutes = {tool['flutes']}, "
+                            f"cutting.spindle_speed_rpm = {d['cutting']['spindle_speed_rpm']}: expected a chip history "
+                            f"of at most {MAX_HISTORY_MB:g} MB; these need {mb:.0f} MB (two revolutions of "
+                            f"{per_tooth * tool['flutes']:.0f} micro steps per slice and flute)")
 
 
 def parse_text(text: str, source: str = "<memory>") -> Scenario:

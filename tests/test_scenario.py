@@ -162,15 +162,15 @@ FILE_CASES: dict[str, tuple[dict[str, Any] | Callable[[], str], tuple[str, ...]]
     "bool-for-int": ({"tool.slices": False}, ("tool.slices = False", "an integer")),
     "string-for-vec3": ({"robot.stiffness_N_mm": "stiff"}, ("robot.stiffness_N_mm = 'stiff'", "3 numbers")),
     "string-in-vec3": ({"robot.damping_ratio": [0.2, "x", 0.2]}, ("robot.damping_ratio[1] = 'x'", "a number")),
-    "zero-robot-mass": ({"robot.mass_kg": 0}, ("robot.mass_kg = 0", "positive")),
-    "zero-float-tool-mass": ({"tool.mass_kg": 0.0}, ("tool.mass_kg = 0.0", "positive")),
+    "zero-robot-mass": ({"robot.mass_kg": 0}, ("robot.mass_kg = 0", "(0, 100000] kg")),
+    "zero-float-tool-mass": ({"tool.mass_kg": 0.0}, ("tool.mass_kg = 0.0", "(0, 1000] kg")),
     "negative-tool-stiffness-entry": (
         {"tool.stiffness_N_mm": [3613.0, -1.0, 69376.0]},
-        ("tool.stiffness_N_mm[1] = -1.0", "positive"),
+        ("tool.stiffness_N_mm[1] = -1.0", "(0, 1e+08] N/mm"),
     ),
-    "negative-spindle-speed": ({"cutting.spindle_speed_rpm": -1}, ("cutting.spindle_speed_rpm = -1", "positive")),
-    "zero-slices": ({"tool.slices": 0}, ("tool.slices = 0", "positive integer")),
-    "negative-cutting-coefficient": ({"cutting.Ktc_MPa": -1.0}, ("cutting.Ktc_MPa = -1.0", ">= 0")),
+    "negative-spindle-speed": ({"cutting.spindle_speed_rpm": -1}, ("cutting.spindle_speed_rpm = -1", "[1, 200000] rpm")),
+    "zero-slices": ({"tool.slices": 0}, ("tool.slices = 0", "an integer in [1, 1000]")),
+    "negative-cutting-coefficient": ({"cutting.Ktc_MPa": -1.0}, ("cutting.Ktc_MPa = -1.0", "[0, 100000] MPa")),
     "axial-depth-beyond-flute-length": (
         {"cutting.axial_depth_mm": 30.0},
         ("cutting.axial_depth_mm = 30.0", "tool.flute_length_mm = 22.0"),
@@ -258,8 +258,8 @@ def test_file_not_utf8(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
 
 # id -> (--set items applied to the valid short.toml; needles the one line must contain)
 SET_CASES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "negative-robot-mass": (("robot.mass_kg=-5",), ("robot.mass_kg = -5", "positive")),
-    "zero-robot-mass": (("robot.mass_kg=0",), ("robot.mass_kg = 0", "positive")),
+    "negative-robot-mass": (("robot.mass_kg=-5",), ("robot.mass_kg = -5", "(0, 100000] kg")),
+    "zero-robot-mass": (("robot.mass_kg=0",), ("robot.mass_kg = 0", "(0, 100000] kg")),
     "macro-not-multiple-of-micro": (("cosim.macro_step_s=1.5e-5",), ("cosim.macro_step_s = 1.5e-05", "whole multiple")),
     "micro-makes-macro-invalid": (("scenario.micro_step_s=3e-5",), ("cosim.macro_step_s = 1e-05", "whole multiple")),
     "bad-cutting-mode": (("cutting.mode=sideways",), ("cutting.mode = 'sideways'", "'up', 'down'")),
@@ -276,7 +276,7 @@ SET_CASES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "inf": (("cutting.spindle_speed_rpm=inf",), ("cutting.spindle_speed_rpm = inf", "finite")),
     "negative-stiffness-entry": (
         ("tool.stiffness_N_mm=[3613.0, -3613.0, 69376.0]",),
-        ("tool.stiffness_N_mm[1] = -3613.0", "positive"),
+        ("tool.stiffness_N_mm[1] = -3613.0", "(0, 1e+08] N/mm"),
     ),
     "vec3-with-2-entries": (("robot.stiffness_N_mm=[301.0, 1932.0]",), ("robot.stiffness_N_mm = [301.0, 1932.0]",)),
     "pitch-not-summing-to-360": (("tool.pitch_deg=[180.0, 170.0]",), ("tool.pitch_deg = [180.0, 170.0]", "360")),
@@ -484,7 +484,7 @@ def test_parse_text_and_validate_directly() -> None:
     assert sc.data == scenario.load(SHORT).data
     with pytest.raises(ScenarioError, match=r"^<text>: not valid TOML"):
         scenario.parse_text("[robot", "<text>")
-    with pytest.raises(ScenarioError, match=r"^robot\.mass_kg = 0: expected a positive number$"):
+    with pytest.raises(ScenarioError, match=r"^robot\.mass_kg = 0: expected a number in \(0, 100000\] kg$"):
         scenario.validate(modified({"robot.mass_kg": 0}))
 
 
@@ -515,4 +515,4 @@ def test_integer_too_large_for_a_float(tmp_path: Path, capsys: pytest.CaptureFix
 def test_macro_over_micro_ratio_overflows(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     sets = ("scenario.micro_step_s=1e-300", "cosim.macro_step_s=1e300", "scenario.duration_s=1e300")
     rc, out, err = run_cli(capsys, mono(SHORT, tmp_path / "out", *sets))
-    assert_user_error(rc, out, err, ("cosim.macro_step_s = 1e+300",))
+    assert_user_error(rc, out, err, ("scenario.duration_s = 1e+300", "(0, 3600] s"))
