@@ -12,23 +12,18 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 
 from cosim import __version__
 from cosim.progress import Progress
-from cosim.rundir import write_json, write_run_dir
+from cosim.rundir import SWEEP_FILES, prepare_out, write_json, write_run_dir
 from cosim.scenario import Scenario, ScenarioError, load
+from cosim.usage import STEP_TIMEOUT_RANGE, UserError, check_environment, seconds
+from cosim.usage import OneLineParser as _Parser
 
-
-class UserError(Exception):
-    """A mistake in the command line or its inputs: printed as one line, exit code 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        raise UserError(f"{self.prog}: {message}")
+ZENOH_COMMANDS = ("launch", "router", "record", "view", "replay")  # the ones that read COSIM_* (cosim.usage)
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -51,22 +46,19 @@ def _add_endpoints(p: argparse.ArgumentParser, prefix: str = "") -> None:
 
 def cmd_mono(args: argparse.Namespace) -> int:
     sc = _scenario(args)
-    from cosim import monolithic
+    import uuid
 
+    from cosim import monolithic
+    from cosim.transport import check_run_id
+
+    run_id = check_run_id(args.run) if args.run else f"mono-{uuid.uuid4().hex[:8]}"
     out = Path(args.out)
+    prepare_out(out, args.force)
     write_run_dir(out, sc)
     progress = Progress("mono", sc.n_steps, enabled=not args.quiet)
     recording = None
     if not args.no_record:
-        import uuid
-
         from cosim.runlog import FILENAME, MonoRecording
-        from cosim.transport import check_run_id
-
-        try:
-            run_id = check_run_id(args.run) if args.run else f"mono-{uuid.uuid4().hex[:8]}"
-        except ValueError as exc:
-            raise UserError(f"--run: {exc}") from None
         from master_node.harness import participant_class
 
         recording = MonoRecording(out / FILENAME, run_id, sc.data, Path(sc.source) if sc.source else None,
@@ -165,6 +157,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from master_node import harness
 
     out = Path(args.out)
+    prepare_out(out, args.force)
     write_run_dir(out, sc)
     progress = Progress("run", sc.n_macro, enabled=not args.quiet)
     from cosim.algorithms import CouplingError
@@ -260,11 +253,13 @@ def cmd_launch(args: argparse.Namespace) -> int:
     run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = Path(args.out)
+    prepare_out(out, args.force)
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     sets = [item for kv in args.set for item in ("--set", kv)]
     master_cmd = [sys.executable, "-m", "master_node", str(args.scenario), "--out", str(out), "--run", run,
                   "--listen", endpoint, *sets] + (["--quiet"] if args.quiet else []) + \
+        ([] if args.step_timeout is None else ["--step-timeout", repr(args.step_timeout)]) + \
         ([] if args.no_record else ["--record", str(out / "run.mcap")]) + \
         (["--rerun", *args.rerun] if args.rerun else []) + (["--reference", args.reference] if args.reference else [])
     procs: dict[str, subprocess.Popen[bytes]] = {}
@@ -313,10 +308,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from cosim import recording
     from cosim.transport import check_run_id, process_config
 
-    try:
-        run = check_run_id(args.run)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
+    run = check_run_id(args.run)
     scenario_file = Path(args.scenario) if args.scenario else None
     if args.stdin:  # fed by the master that started this process (cosim.observer)
         import json
@@ -358,6 +350,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     for scheme in schemes:  # same validation as the file, for each combination
         for h in hs:
             load(args.scenario, args.set + [f"cosim.scheme={scheme}", f"cosim.macro_step_s={h!r}"])
+    prepare_out(Path(args.out), args.force, holds=SWEEP_FILES)
     try:
         result = sweep.sweep(args.scenario, hs, schemes, Path(args.out), args.set, args.jobs)
     except RuntimeError as exc:
@@ -467,7 +460,7 @@ def _republish(src: Path, run: str, args: argparse.Namespace) -> int:
     from cosim import codec, recording
     from cosim.transport import Bus, check_run_id, process_config
 
-    new_run = check_run_id(args.new_run) if args.new_run else f"replay-{uuid.uuid4().hex[:8]}"
+    new_run = check_run_id(args.new_run, "--new-run") if args.new_run else f"replay-{uuid.uuid4().hex[:8]}"
     bus = Bus(new_run, process_config("peer", args.listen, args.connect))
     n = 0
     try:
@@ -570,6 +563,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--out", required=True, help="output directory (timeseries.npy, summary.json)")
     m.add_argument("--run", help="run id in the recording (default: mono-<random>)")
     m.add_argument("--no-record", action="store_true", help="do not record the time series to OUT/run.mcap")
+    m.add_argument("--force", action="store_true", help="replace OUT if it holds a run (removed first, whole)")
     m.set_defaults(func=cmd_mono)
 
     f = sub.add_parser("forces", help="cutting forces of a rigid tool at the nominal feed")
@@ -587,6 +581,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--h", help="macro step in s, a whole multiple of the micro step (cosim.macro_step_s)")
     r.add_argument("--extrapolation", help="0, 1 or 2 (cosim.extrapolation)")
     r.add_argument("--acceleration", help="none, constant, aitken or iqn-ils (cosim.acceleration)")
+    r.add_argument("--force", action="store_true", help="replace OUT if it holds a run (removed first, whole)")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("compare", help="accuracy of a run against a reference (eqs. 1-3, energy residual)")
@@ -603,6 +598,9 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--rerun", nargs="+", metavar="SINK", help="live Rerun view: spawn | connect [URL] | save FILE.rrd "
                                                               "| serve")
     la.add_argument("--reference", help="with --rerun: a cosim mono run directory for the eq. 1 error plots")
+    la.add_argument("--force", action="store_true", help="replace OUT if it holds a run (removed first, whole)")
+    la.add_argument("--step-timeout", type=seconds("--step-timeout", *STEP_TIMEOUT_RANGE),
+                    help="seconds without progress after which a participant counts as hung (default: the master's)")
     la.set_defaults(func=cmd_launch)
 
     ro = sub.add_parser("router", help="a Zenoh router, for nodes on several machines")
@@ -636,6 +634,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheme", default="iterative", help="comma-separated schemes (default iterative)")
     sw.add_argument("--out", required=True, help="output directory (one run directory per case, sweep.json)")
     sw.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
+    sw.add_argument("--force", action="store_true", help="replace OUT if it holds a sweep already (removed first, whole)")
     sw.set_defaults(func=cmd_sweep)
     rpt = sub.add_parser("report", help="the paper's figures and tables from a sweep directory (report.md, figures/)")
     rpt.add_argument("dir", help="a cosim sweep --out directory (sweep.json, mono/, one run directory per case)")
@@ -682,6 +681,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _process_command(argv[0], argv[1:])
     try:
         args = build_parser().parse_args(argv)
+        if args.command in ZENOH_COMMANDS:
+            check_environment()  # before a process starts or a file is made
         return int(args.func(args))
     except (UserError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -36,8 +36,10 @@ from cosim import codec
 from cosim.algorithms import CouplingError
 from cosim.dataplane import Control, Ended, PeerLostError, Stepper
 from cosim.participant import Participant
+from cosim.progress import Reminder
 from cosim.scenario import Scenario, ScenarioError, validate
 from cosim.transport import Bus
+from cosim.usage import INIT_TIMEOUT_RANGE, OneLineParser, UserError, check_environment, seconds
 from schemas.messages import Announce, Bye, Error, Ready, Start, Stats
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED = 0, 1, 2, 3
@@ -45,19 +47,23 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED = 0, 1, 2, 3
 
 def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus: Bus,
           template: type[Participant], init_timeout_s: float = 120.0, idle_timeout_s: float = 600.0,
-          log: logging.Logger | None = None) -> int:
+          log: logging.Logger | None = None, endpoint: str = "the master's endpoint") -> int:
     """Run the participant side of the protocol until the run ends; returns the exit code.
     ``template`` is the participant class (its ports and columns are announced before the model
-    exists)."""
+    exists); ``endpoint``: where this process looks for the master, named while it waits."""
     log = log or logging.getLogger(f"cosim.{name}")
     run = bus.run
     instance = uuid.uuid4().hex[:12]
+    remind = Reminder(log.info)
+    start_master = f"start `cosim master SCENARIO --out DIR --run {run}` (or a router) there"
     # the duplicate check below only sees the network once the session has joined it
     joined_by = time.monotonic() + init_timeout_s
     while bus.connected_peers() == 0:
-        if time.monotonic() > joined_by:
-            log.error("no Zenoh peer reachable within %.0f s", init_timeout_s)
-            return EXIT_FAILED
+        left = joined_by - time.monotonic()
+        if left < 0:
+            log.error("no Zenoh peer reachable on %s within %.0f s: %s", endpoint, init_timeout_s, start_master)
+            return EXIT_USAGE
+        remind(f"waiting for a Zenoh peer on {endpoint} ({left:.0f} s left): {start_master}")
         time.sleep(0.02)
     time.sleep(0.1)  # and has received the liveliness tokens already declared there
     others = bus.alive(bus.key(name, "alive/*"))
@@ -120,7 +126,10 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
         if now > deadline:
             log.error("no %s from the master of run %r within %.0f s", "init" if model is None else "start", run,
                       init_timeout_s)
-            return EXIT_FAILED
+            return EXIT_USAGE if model is None else EXIT_FAILED
+        if model is None:
+            remind(f"waiting for the init of the master of run {run!r} ({deadline - now:.0f} s left; "
+                   f"{bus.connected_peers()} Zenoh peers connected on {endpoint}): is its --run {run}?")
         if model is None and now >= next_announce:
             bus.publish(name, announce)
             next_announce = now + 0.25
@@ -224,29 +233,41 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
 def main(argv: list[str] | None, role: str, template: type[Participant],
          factory: Callable[[Scenario], Participant]) -> int:
     """Command line of a participant process (``python -m robot_node`` and the like)."""
-    import argparse
     import sys
 
-    from cosim.transport import DEFAULT_ENDPOINT, TransportError, process_config
+    from cosim.transport import DEFAULT_ENDPOINT, TransportError, endpoints, process_config
 
-    ap = argparse.ArgumentParser(prog=f"python -m {role}_node", description=f"The {role} participant process.")
-    ap.add_argument("--run", default=os.environ.get("COSIM_RUN", "default"), help="run id (env COSIM_RUN)")
-    ap.add_argument("--name", default=role, help=f"participant name (default {role})")
-    ap.add_argument("--connect", action="append", help=f"Zenoh endpoint(s) to connect to (env COSIM_CONNECT; "
-                                                       f"default {DEFAULT_ENDPOINT})")
-    ap.add_argument("--listen", action="append", help="Zenoh endpoint(s) to listen on (env COSIM_LISTEN)")
-    ap.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"))
-    ap.add_argument("--init-timeout", type=float, default=120.0, help="seconds to wait for the master's init")
-    args = ap.parse_args(argv)
+    try:
+        args = _arguments(argv, role)
+        check_environment()
+    except (UserError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name}: %(message)s", stream=sys.stderr)
     try:
         bus = Bus(args.run, process_config(args.mode, args.listen, args.connect))
     except (ValueError, TransportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    endpoint = (endpoints(args.connect, "COSIM_CONNECT") or [DEFAULT_ENDPOINT])[0]
     try:
-        return serve(factory, args.name, role, bus, template, init_timeout_s=args.init_timeout)
+        return serve(factory, args.name, role, bus, template, init_timeout_s=args.init_timeout, endpoint=endpoint)
     except KeyboardInterrupt:
         return EXIT_FAILED
     finally:
         bus.close()
+
+
+def _arguments(argv: list[str] | None, role: str) -> Any:
+    from cosim.transport import DEFAULT_ENDPOINT
+
+    ap = OneLineParser(prog=f"python -m {role}_node", description=f"The {role} participant process.")
+    ap.add_argument("--run", default=os.environ.get("COSIM_RUN", "default"), help="run id (env COSIM_RUN)")
+    ap.add_argument("--name", default=role, help=f"participant name (default {role})")
+    ap.add_argument("--connect", action="append", help=f"Zenoh endpoint(s) to connect to (env COSIM_CONNECT; "
+                                                       f"default {DEFAULT_ENDPOINT})")
+    ap.add_argument("--listen", action="append", help="Zenoh endpoint(s) to listen on (env COSIM_LISTEN)")
+    ap.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"))
+    ap.add_argument("--init-timeout", type=seconds("--init-timeout", *INIT_TIMEOUT_RANGE), default=120.0,
+                    help="seconds to wait for the master's init")
+    return ap.parse_args(argv)

@@ -1,9 +1,11 @@
-"""A progress bar on stderr that appears only for runs that last more than a couple of seconds."""
+"""A progress bar on stderr that appears only for runs that last more than a couple of seconds, and
+the reminder a process waiting for others prints."""
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from typing import TextIO
 
 
@@ -45,3 +47,21 @@ class Progress:
         if self.enabled and self.shown and self.tty:
             self.stream.write("\n")
             self.stream.flush()
+
+
+class Reminder:
+    """A waiting process says, every ``every_s``, one line of what it waits for (``say``, e.g. a
+    logger's info): an operator who started one process alone sees what else to start, and where."""
+
+    def __init__(self, say: Callable[[str], None], every_s: float = 5.0) -> None:
+        self.say = say
+        self.every = every_s
+        self.due = time.monotonic() + every_s
+
+    def __call__(self, text: str) -> float:
+        """Say ``text`` if it is time; the seconds until the next reminder is due."""
+        now = time.monotonic()
+        if now >= self.due:
+            self.say(text)
+            self.due = now + self.every
+        return self.due - now

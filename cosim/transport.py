@@ -51,9 +51,9 @@ class ConfigError(ValueError):
     """A bad Zenoh setting from a flag or an environment variable: one line, exit code 2."""
 
 
-def check_run_id(run: str) -> str:
+def check_run_id(run: str, where: str = "--run") -> str:
     if not _RUN_ID.match(run):
-        raise ValueError(f"run id {run!r}: expected 1-64 characters from A-Z a-z 0-9 _ . -")
+        raise ConfigError(f"{where} = {run!r}: expected a run id of 1-64 characters from A-Z a-z 0-9 _ . -")
     return run
 
 
@@ -192,7 +192,10 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
 # favoured it by 2-7 %; but the full 5 s paper run then took 41.5 s instead of 31.6 s in the
 # benchmark (one sample each, `python bench/bench.py --only-targets`), so it is not switched.
 EXPRESS = True
-SPIN_S = float(os.environ.get("COSIM_SPIN_S", "0.002"))  # how long a wait on the critical path spins before it sleeps
+try:  # how long a wait on the critical path spins before it sleeps; a bad value: cosim.usage says so
+    SPIN_S = float(os.environ.get("COSIM_SPIN_S", "0.002"))
+except ValueError:
+    SPIN_S = 0.002
 
 
 class Receiver:

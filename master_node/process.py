@@ -20,7 +20,6 @@ Exit codes: 0 run complete, 1 run aborted (participant lost, divergence), 2 bad 
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import queue
@@ -34,10 +33,11 @@ from pathlib import Path
 
 from cosim import codec
 from cosim.algorithms import CouplingError
-from cosim.progress import Progress
-from cosim.rundir import write_json, write_run_dir
+from cosim.progress import Progress, Reminder
+from cosim.rundir import prepare_out, write_json, write_run_dir
 from cosim.scenario import ScenarioError, load
-from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, process_config
+from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, endpoints, process_config
+from cosim.usage import INIT_TIMEOUT_RANGE, STEP_TIMEOUT_RANGE, OneLineParser, UserError, check_environment, seconds
 from master_node import harness
 from master_node.remote import Checked, Inbox, ParticipantLostError
 from schemas.messages import Announce, Grant, Peer, Start, Stop
@@ -56,19 +56,25 @@ def _ports(ports: list) -> list[tuple[str, str, int]]:
     return [(p.name, p.unit, p.size) for p in ports]
 
 
-def collect(bus: Bus, timeout_s: float) -> dict[str, Announce]:
-    """Announcements of the participants the run needs, first instance of each name wins."""
+def collect(bus: Bus, timeout_s: float, endpoint: str = DEFAULT_ENDPOINT) -> dict[str, Announce]:
+    """Announcements of the participants the run needs, first instance of each name wins; every
+    few seconds a line saying which are missing and how to start them (``endpoint``: where they
+    reach this master)."""
     inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     bus.subscribe(bus.key("*", "announce"), lambda key, payload: inbox.put(payload))
     accepted: dict[str, Announce] = {}
     deadline = time.monotonic() + timeout_s
+    remind = Reminder(log.info)
     while len(accepted) < len(ROLES):
         left = deadline - time.monotonic()
+        missing = [r for r in ROLES if r not in accepted]
         if left <= 0:
-            missing = ", ".join(r for r in ROLES if r not in accepted)
-            raise HandshakeError(f"no announcement from {missing} in run {bus.run!r} within {timeout_s:g} s")
+            raise HandshakeError(f"no announcement from {', '.join(missing)} in run {bus.run!r} within {timeout_s:g} s")
+        wait = remind(f"waiting for {', '.join(missing)} to announce in run {bus.run!r} on {endpoint} "
+                      f"({left:.0f} s left): start " + " and ".join(f"`cosim {r} --run {bus.run} --connect {endpoint}`"
+                                                                   for r in missing))
         try:
-            payload = inbox.get(timeout=left)
+            payload = inbox.get(timeout=min(left, wait))
         except queue.Empty:
             continue
         try:
@@ -145,7 +151,15 @@ def lost_report(bus: Bus, proxies: dict[str, Checked], router: str | None) -> st
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m master_node", description=__doc__.splitlines()[0])
+    try:
+        return _main(argv)
+    except UserError as exc:  # before anything started: nothing to stop or to write
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(argv: list[str] | None) -> int:
+    ap = OneLineParser(prog="python -m master_node", description=__doc__.splitlines()[0])
     env = os.environ
     ap.add_argument("scenario", nargs="?", default=env.get("COSIM_SCENARIO") or None,
                     help="scenario file (env COSIM_SCENARIO)")
@@ -158,8 +172,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", action="append", help="Zenoh endpoint(s) to connect to, e.g. a router (env "
                                                        "COSIM_CONNECT)")
     ap.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"))
-    ap.add_argument("--step-timeout", type=float, default=1.0, help="seconds a participant has for one step")
-    ap.add_argument("--init-timeout", type=float, default=120.0, help="seconds to wait for participants to join")
+    ap.add_argument("--step-timeout", type=seconds("--step-timeout", *STEP_TIMEOUT_RANGE), default=1.0,
+                    help="seconds a participant has for one step")
+    ap.add_argument("--init-timeout", type=seconds("--init-timeout", *INIT_TIMEOUT_RANGE), default=120.0,
+                    help="seconds to wait for participants to join")
+    ap.add_argument("--force", action="store_true", help="replace --out if it holds a run (removed first, whole)")
     ap.add_argument("--record", default=env.get("COSIM_RECORD") or None,
                     help="record every message of the run to this MCAP file (env COSIM_RECORD)")
     ap.add_argument("--rerun", nargs="+", metavar="SINK", help="live Rerun view: spawn | connect [URL] | "
@@ -167,6 +184,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference", help="with --rerun: a cosim mono run directory for the eq. 1 error plots")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    try:
+        check_environment()
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     logging.basicConfig(level=logging.INFO, format="%(asctime)s master: %(message)s", stream=sys.stderr)
     if args.scenario is None or args.out is None:
         print(f"error: {'a scenario file (argument or COSIM_SCENARIO)' if args.scenario is None else '--out (or COSIM_OUT)'}"
@@ -188,6 +209,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
+    try:
+        prepare_out(out, args.force)
+    except UserError:
+        bus.close()
+        raise
     write_run_dir(out, sc)
     # Observers run in their own niced processes, fed from this bus's tap (cosim.observer): the
     # master sees every message of the protocol in the order it acted on them.
@@ -232,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, on_sigterm)
     try:
         bus.token("master", uuid.uuid4().hex[:12])
-        announced = collect(bus, args.init_timeout)
+        reach = endpoints(args.connect, "COSIM_CONNECT") or endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
+        announced = collect(bus, args.init_timeout, reach[0])
         router = router_answers(bus, 1.0)
         for name in ROLES:
             proxies[name] = Checked(inbox, announced[name], sc.data, sc.micro_step, args.step_timeout,

@@ -1,0 +1,83 @@
+"""What an operator types and sets, checked before anything starts: one line each, exit code 2.
+
+Every command-line parser of the project is a :class:`OneLineParser`; timeouts go through
+:func:`seconds`; :func:`check_environment` reads every ``COSIM_*`` variable a process uses, so that
+a bad one is refused before a process is started or a file is created (the Zenoh settings
+themselves are checked where they are applied, by :mod:`cosim.transport`, with the same words).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shlex
+from collections.abc import Callable
+from typing import NoReturn
+
+STEP_TIMEOUT_RANGE = (0.05, 3600.0)  # s: below, a loaded machine's scheduling alone would trip it
+INIT_TIMEOUT_RANGE = (0.5, 86400.0)  # s: the participants' start (imports, kernel compilation) takes seconds
+
+
+class UserError(Exception):
+    """A mistake in the command line or its inputs: printed as one line, exit code 2."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse without the usage block on a mistake: the caller prints one line and exits 2."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UserError(f"{self.prog}: {message}")
+
+
+def seconds(flag: str, lo: float, hi: float) -> Callable[[str], float]:
+    """An argparse ``type``: a finite duration in [lo, hi] seconds."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not lo <= value <= hi:  # nan fails both
+            raise UserError(f"{flag} = {text}: expected seconds in [{lo:g}, {hi:g}]")
+        return value
+
+    return parse
+
+
+_FLAGS = ("", "0", "1", "false", "true", "no", "yes")
+
+
+def check_environment(environ: dict[str, str] | None = None) -> None:
+    """Every ``COSIM_*`` variable the processes read, refused with one line (a
+    :class:`~cosim.transport.ConfigError`) if it is set to something they cannot use."""
+    from cosim.transport import ConfigError, check_endpoint, check_run_id, env_settings, split_endpoints
+
+    env = os.environ if environ is None else environ
+
+    def get(name: str) -> str:
+        return env.get(name, "").strip()
+
+    for name in ("COSIM_LISTEN", "COSIM_CONNECT"):
+        for endpoint in split_endpoints(get(name)):
+            check_endpoint(endpoint, name)
+    if get("COSIM_MODE") not in ("", "peer", "client"):
+        raise ConfigError(f"COSIM_MODE = {get('COSIM_MODE')!r}: expected peer or client")
+    if get("COSIM_RUN"):
+        check_run_id(get("COSIM_RUN"), "COSIM_RUN")
+    if get("COSIM_LOWLATENCY").lower() not in _FLAGS:
+        raise ConfigError(f"COSIM_LOWLATENCY = {get('COSIM_LOWLATENCY')!r}: expected 1 or 0 (true/false, yes/no)")
+    spin = get("COSIM_SPIN_S")
+    if spin:
+        try:
+            value = float(spin)
+        except ValueError:
+            value = math.nan
+        if not 0 <= value <= 0.1:
+            raise ConfigError(f"COSIM_SPIN_S = {spin!r}: expected seconds in [0, 0.1], e.g. 0.002")
+    try:
+        shlex.split(get("COSIM_SET"))
+    except ValueError as exc:
+        raise ConfigError(f"COSIM_SET = {get('COSIM_SET')!r}: expected space-separated KEY=VALUE ({exc})") from None
+    if environ is None:
+        env_settings([], [])  # COSIM_LEASE_S, COSIM_TLS_*: the values; which endpoints need TLS comes later
