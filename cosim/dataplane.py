@@ -36,8 +36,9 @@ HELLO = -1  # the step index of the data plane's start barrier
 
 
 def barrier_timeout(step_timeout_s: float) -> float:
-    """How long the participants may take to meet on the data plane before step 0."""
-    return max(5.0, 10 * step_timeout_s)
+    """How long the participants may take to meet on the data plane before step 0 (at most 30 s:
+    the step timeout of participants whose progress the master watches is a minute or more)."""
+    return max(5.0, min(10 * step_timeout_s, 30.0))
 
 
 class PeerLostError(RuntimeError):

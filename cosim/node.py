@@ -208,7 +208,8 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
     last_message = time.monotonic()
     while True:
         try:
-            kind, payload = inbox.get(timeout=1.0)
+            # short: the master's watchdog sees this process run while it checks the last records
+            kind, payload = inbox.get(timeout=0.05)
         except queue.Empty:
             if time.monotonic() - last_message > idle_timeout_s:
                 log.error("no stop for %.0f s; leaving", idle_timeout_s)

@@ -40,6 +40,7 @@ from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, endpoints, pr
 from cosim.usage import INIT_TIMEOUT_RANGE, STEP_TIMEOUT_RANGE, OneLineParser, UserError, check_environment, seconds
 from master_node import harness
 from master_node.remote import Checked, Inbox, ParticipantLostError
+from master_node.watchdog import Watchdog, local_pid, wall_deadline
 from schemas.messages import Announce, Grant, Peer, Start, Stop
 
 ROLES = ("robot", "workpiece")
@@ -247,6 +248,7 @@ def _main(argv: list[str] | None) -> int:
     finishing = [False]
     router: str | None = None
     network_gone = False
+    watchdog: Watchdog | None = None
 
     def on_sigterm(signum: int, frame: object) -> None:
         # docker compose stops every container once one exits (--exit-code-from): during the run
@@ -261,9 +263,13 @@ def _main(argv: list[str] | None) -> int:
         reach = endpoints(args.connect, "COSIM_CONNECT") or endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
         announced = collect(bus, args.init_timeout, reach[0])
         router = router_answers(bus, 1.0)
+        # participants on this host: hung when they get no CPU time for the step timeout, and
+        # a wall-clock deadline wide enough for a loaded machine (master_node.watchdog)
+        watched = {n: p for n, a in announced.items() if (p := local_pid(a.host, a.pid, a.role)) is not None}
+        step_wall = wall_deadline(args.step_timeout) if len(watched) == len(ROLES) else args.step_timeout
+        watchdog = Watchdog(watched, args.step_timeout, inbox.lost)
         for name in ROLES:
-            proxies[name] = Checked(inbox, announced[name], sc.data, sc.micro_step, args.step_timeout,
-                                    args.init_timeout)
+            proxies[name] = Checked(inbox, announced[name], sc.data, sc.micro_step, step_wall, args.init_timeout)
 
         def on_liveliness(key: str, alive: bool) -> None:
             parts = key.split("/")  # cosim/<run>/<name>/alive/<instance>
@@ -272,7 +278,8 @@ def _main(argv: list[str] | None) -> int:
 
         bus.watch_liveliness(bus.key("*", "alive/*"), on_liveliness)
         progress = Progress("master", sc.n_macro, enabled=not args.quiet)
-        granter = Granter(bus, proxies, sc.n_macro, args.step_timeout)
+        granter = Granter(bus, proxies, sc.n_macro, step_wall)
+        watchdog.start()
         result = harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]),
                              started=granter.started, after_step=granter.after_step)
         finishing[0] = True
@@ -292,6 +299,8 @@ def _main(argv: list[str] | None) -> int:
         reason, code = "interrupted", 130
     finally:
         finishing[0] = True
+        if watchdog is not None:
+            watchdog.stop()
         try:
             bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
             deadline = time.monotonic() + (2.0 if code == 0 else 0.0 if network_gone else 0.5)
