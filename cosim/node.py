@@ -3,7 +3,8 @@
 Protocol, participant side:
 
 1. refuse to start if a process with the same name is already alive in the run;
-2. declare the liveliness token, announce every 0.25 s until the master's ``init`` arrives;
+2. declare the liveliness token, announce every 0.25 s until the master's ``init`` arrives
+   (every 5 s a line saying so; no Zenoh peer or no init within the init timeout: exit 2);
 3. ``init`` for another instance of the same name: leave (exit 3);
    for this one: build the model from the scenario in it, compile the kernels (one step
    saved and restored), answer ``ready`` with the outputs at t = 0;
