@@ -8,13 +8,14 @@ it polls for a peer's output, a grant or the master's stop every few millisecond
 (cosim.transport.Receiver, cosim.node). Under load those polls come later, but in a second they
 come many times, or the thread is at least runnable (state R); a stopped (SIGSTOP) or
 deadlocked process gets no CPU time and is not runnable (state T or S). So for participants on this
-host (same host name, a live pid running that participant) the master watches the main thread's
+host (same host name and network namespace, a live pid running that participant) the master watches the main thread's
 run time (``/proc/PID/schedstat``, nanoseconds) and gives the wall-clock deadline a wide margin
 (:func:`wall_deadline`); participants elsewhere keep the plain step deadline.
 """
 
 from __future__ import annotations
 
+import os
 import socket
 import threading
 import time
@@ -48,8 +49,15 @@ def _state(pid: int) -> str:
 
 
 def local_pid(host: str, pid: int, role: str) -> int | None:
-    """``pid`` if that participant runs on this host and its progress can be read here."""
+    """``pid`` if that participant runs on this host, in this network namespace (a container or a
+    namespace of its own is a host of its own: its links can fail apart from ours), and its
+    progress can be read here."""
     if host != socket.gethostname() or _run_ns(pid) is None:
+        return None
+    try:
+        if os.stat(f"/proc/{pid}/ns/net").st_ino != os.stat("/proc/self/ns/net").st_ino:
+            return None
+    except OSError:
         return None
     try:
         cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
