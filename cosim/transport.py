@@ -60,9 +60,9 @@ class ConfigError(ValueError):
     """A bad Zenoh setting from a flag or an environment variable: one line, exit code 2."""
 
 
-def check_run_id(run: str) -> str:
+def check_run_id(run: str, where: str = "--run") -> str:
     if not _RUN_ID.match(run):
-        raise ValueError(f"run id {run!r}: expected 1-64 characters from A-Z a-z 0-9 _ . -")
+        raise ConfigError(f"{where} = {run!r}: expected a run id of 1-64 characters from A-Z a-z 0-9 _ . -")
     return run
 
 
@@ -213,7 +213,10 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
 # favoured it by 2-7 %; but the full 5 s paper run then took 41.5 s instead of 31.6 s in the
 # benchmark (one sample each, `python bench/bench.py --only-targets`), so it is not switched.
 EXPRESS = True
-SPIN_S = float(os.environ.get("COSIM_SPIN_S", "0.002"))  # how long a wait on the critical path spins before it sleeps
+try:  # how long a wait on the critical path spins before it sleeps; a bad value: cosim.usage says so
+    SPIN_S = float(os.environ.get("COSIM_SPIN_S", "0.002"))
+except ValueError:
+    SPIN_S = 0.002
 
 
 class Receiver:
@@ -263,7 +266,7 @@ def open_session(conf: zenoh.Config, key: bytes | None) -> zenoh.Session:
     """A session; with a run key, one that links only with sessions holding the same key (Zenoh's
     user/password authentication, credentials derived from the key). Zenoh reads the password
     dictionary from a file at open: it lives in a private directory for that moment only."""
-    if key is None or os.environ.get("COSIM_ZENOH_AUTH", "1").strip() == "0":
+    if key is None or os.environ.get("COSIM_ZENOH_AUTH", "1").strip().lower() in ("0", "false", "no"):
         return zenoh.open(conf)
     user, password = auth.zenoh_credentials(key)
     with tempfile.TemporaryDirectory(prefix="cosim-auth-") as private:  # mode 0700
