@@ -5,7 +5,8 @@ the Zenoh peers its session sees), and for SECONDS does everything a stranger ca
 announces itself as the workpiece, squats liveliness tokens, sends the robot an init of its own
 (a 500 kg robot) and a start, forges robot outputs ahead of the robot, replays every sealed
 message it overhears verbatim (payload and seal) and on other keys, stops the run and reports
-errors, and floods the master with 1 MB announcements once the run is stepping. Then it prints
+errors, and floods the master with 300 announcements of 1 MB once the run is stepping (or, not
+linked, at once, saying ``flooded``: it puts them anyway). Then it prints
 ``sent {...}`` (JSON counts per attack).
 """
 
@@ -46,7 +47,7 @@ def on_sample(sample: zenoh.Sample) -> None:
             last_robot_step[0] = max(last_robot_step[0], int(msgspec.json.decode(payload)["step"]))
 
 
-subscriber = session.declare_subscriber(f"cosim/{run}/**", on_sample)
+subscriber = session.declare_subscriber(f"cosim/{run}/**", on_sample, allowed_origin=zenoh.Locality.REMOTE)
 tokens = [session.liveliness().declare_token(k) for k in (
     f"cosim/{run}/workpiece/alive/squat", f"cosim/{run}/workpiece/alive/squat/{'0' * 32}",
     f"cosim/{run}/robot/alive/squat/abc", f"cosim/{run}/master/alive/squat/{'f' * 32}")]
@@ -54,14 +55,18 @@ deadline = time.monotonic() + 10
 while bus.connected_peers() == 0 and time.monotonic() < deadline:
     time.sleep(0.05)
 print("linked", bus.connected_peers(), flush=True)
+big = codec.encode(Announce(run=run, name="workpiece", role="workpiece", instance="rogue0000001", pid=1,
+                            host="x" * (1 << 20), inputs=[], outputs=[], columns=[], capabilities=[]))
+if bus.connected_peers() == 0:  # shut out: put the flood anyway, before the run starts
+    for _ in range(300):
+        bus.put(bus.key("robot", "announce"), big)
+    print("flooded", flush=True)
 
 ports = {"in": [Port("force", "N", 3)], "out": [Port("position", "m", 3), Port("velocity", "m/s", 3)]}
 fake_wp = Announce(run=run, name="workpiece", role="workpiece", instance="rogue0000001", pid=1, host="rogue",
                    inputs=ports["out"], outputs=ports["in"], columns=[], capabilities=["save-restore"])
 heavy = load(scenario_file).data
 heavy = {**heavy, "robot": {**heavy["robot"], "mass_kg": 500.0}}
-big = codec.encode(Announce(**{**{f: getattr(fake_wp, f) for f in fake_wp.__struct_fields__},
-                               "host": "x" * (1 << 20)}))
 sent: Counter[str] = Counter()
 end = time.monotonic() + seconds
 next_replay = 0

@@ -180,7 +180,8 @@ def test_a_lost_participant_aborts_the_run_within_2_s(fault: str, procs: Procs, 
 def test_a_second_participant_with_the_same_name_is_refused(procs: Procs, tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out"
-    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.2")
+    # long enough for a twin to start mid-run
+    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.45")
     ps = start_run(procs, "dup", out, *sets, endpoint=endpoint)
     wait_for(lambda: _stepping(out), 120, "the run to step")
     twin = procs.start("twin", "-m", "robot_node", "--run", "dup", "--connect", endpoint)

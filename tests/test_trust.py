@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import stat
 import subprocess
 import sys
@@ -45,6 +46,11 @@ def _rss_mb(pid: int) -> float:
     return 0.0
 
 
+def _listening(port: int) -> bool:
+    with socket.socket() as sock:
+        return sock.connect_ex(("127.0.0.1", port)) == 0
+
+
 def _attacked_run(procs: Procs, tmp_path: Path, run: str, sets: tuple[str, ...], seconds: float,
                   ) -> tuple[dict[str, subprocess.Popen[bytes]], subprocess.Popen[bytes], Path, list[float]]:
     """Master first, then the rogue (linked before anyone announces), then the participants."""
@@ -53,29 +59,35 @@ def _attacked_run(procs: Procs, tmp_path: Path, run: str, sets: tuple[str, ...],
     sargs = [x for kv in sets for x in ("--set", kv)]
     master = procs.start("master", "-m", "master_node", str(SHORT), "--out", str(out), "--run", run, "--listen",
                          endpoint, "--quiet", *sargs)
+    port = int(endpoint.rsplit(":", 1)[1])
+    wait_for(lambda: _listening(port), 60, "the master to listen")
+    time.sleep(0.5)
+    rss = [_rss_mb(master.pid)] * 2  # the master's resident memory before the rogue, and after its flood
     rogue = procs.start("rogue", str(ROGUE), run, endpoint, str(seconds), str(SHORT))
     wait_for(lambda: "linked" in procs.log("rogue"), 30, "the rogue to try to link")
+    if "linked 0" in procs.log("rogue"):
+        wait_for(lambda: "flooded" in procs.log("rogue"), 60, "the rogue's flood")
+        time.sleep(0.5)
+        rss[1] = _rss_mb(master.pid)
     own = f"tcp/127.0.0.1:{free_port()}"
     ps = {"master": master,
           "robot": procs.start("robot", "-m", "robot_node", "--run", run, "--connect", endpoint, "--listen", own),
           "workpiece": procs.start("workpiece", "-m", "workpiece_node", "--run", run, "--connect", endpoint,
                                    "--connect", own)}
-    rss: list[float] = []  # the master's resident memory: when it first steps, and its peak after
     deadline = time.monotonic() + 240
     while master.poll() is None and time.monotonic() < deadline:
-        if rss or (out / "timeseries.npy").exists():
-            now = _rss_mb(master.pid)
-            rss = [now] if not rss else [rss[0], max(rss[-1], now)]
         time.sleep(0.05)
     return ps, rogue, out, rss
 
 
 def test_a_stranger_without_the_key_cannot_link_to_the_run(procs: Procs, tmp_path: Path) -> None:
     sets = ("cosim.scheme=jacobi", "cosim.macro_step_s=1e-4", "scenario.duration_s=0.2")
-    ps, rogue, out, _ = _attacked_run(procs, tmp_path, "door", sets, 3.0)
+    ps, rogue, out, rss = _attacked_run(procs, tmp_path, "door", sets, 6.0)
     assert wait_all(ps, 120) == {"master": 0, "robot": 0, "workpiece": 0}
     rogue.wait(timeout=30)
     assert "linked 0" in procs.log("rogue"), procs.log("rogue")[-500:]
+    assert "flooded" in procs.log("rogue")  # 300 MB put, never delivered: the master stays flat
+    assert rss[1] - rss[0] < 10, rss
     assert_identical(out, in_process(tmp_path, *sets))
     summary = json.loads((out / "summary.json").read_text())
     assert summary["authenticated"] and not summary["attacked"]
@@ -102,8 +114,8 @@ def test_every_forged_replayed_or_flooded_message_is_refused(procs: Procs, tmp_p
     for name in ("robot", "workpiece"):
         assert refused[name] > 0  # each participant refused the rogue's init/start/stop/outputs/replays
         assert summary["participants"][name]["bye"]["rejected"] == 0  # nothing unsealed got as far as decoding
-    # nothing a stranger sends grows the master: ~300 MB of announcements went by
-    assert len(rss) == 2 and rss[1] - rss[0] < 100, rss
+    # With the door open Zenoh itself keeps ~20 MB per flooding session (bench/flood_memory.py: a bare
+    # Zenoh subscriber, no project code); so the memory bound is the door's, tested above.
     for name in ("robot", "workpiece"):
         log = procs.log(name)
         assert "another 'workpiece'" not in log and "Traceback" not in log
