@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -387,8 +388,18 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
     src, _run = _recording(args.mcap)
     dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
-    n = recording.recover(src, dst)
-    print(f"recovered {n} messages from {src} -> {dst}")
+    try:
+        r = recording.recover(src, dst)
+    except OSError as exc:
+        raise UserError(f"recover: cannot write {dst} ({exc.strerror})") from None
+    dropped = f"{sum(r.lost.values())}" + (" and what followed the cut (no summary to count it)" if r.uncounted else "")
+    print(f"recovered {r.count} messages from {src} -> {dst} in {r.seconds:.2f} s: dropped {dropped}; kept "
+          f"{r.metadata} metadata, {r.attachments} attachments, {r.schemas} schemas"
+          + (" (the scenario metadata rebuilt from the init message)" if r.rebuilt_scenario else ""))
+    for topic in sorted(set(r.saved) | set(r.lost)):
+        print(f"  {topic}: saved {r.saved[topic]}, dropped {r.lost[topic]}")
+    if r.damage is not None:
+        print(f"warning: {r.damage}", file=sys.stderr)
     return 0
 
 
@@ -676,13 +687,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_WARNINGS: list[str] = []
+
+
+def _keep_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    _WARNINGS.append(f"warning: {message}")  # one line each, said once the command is done
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    warnings.showwarning = _keep_warning
     if argv and argv[0] in PROCESS_COMMANDS:
         return _process_command(argv[0], argv[1:])
     try:
         args = build_parser().parse_args(argv)
-        return int(args.func(args))
+        code = int(args.func(args))
+        for line in _WARNINGS:  # a failed command says its one error line only
+            print(line, file=sys.stderr)
+        return code
     except (UserError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -11,6 +11,15 @@ Off the critical path: the subscriber callback only appends to a list; a writer 
 in batches. Chunks are small (256 KiB) and flushed as they close, so a kill -9 at any moment
 leaves every complete chunk readable; ``cosim recover`` rewrites such a file as a valid, indexed
 one.
+
+Every reader here reads through :mod:`cosim.mcapscan`: a damaged record (flipped bytes, a zeroed
+block, a cut end) is skipped whole, CRCs checked, and reading carries on with the intact records
+after it. What each reader then does with a gap: ``recover`` keeps every intact message, the
+metadata, schemas and attachments, and says what it saved and dropped per channel; ``export``,
+``replay`` (Rerun, bus) read the intact part and warn (:class:`DamagedRecording`, one line);
+``redrive`` stops at the first gap in its subsystem's records (the model's state after a gap is
+unknown) and warns; ``cosim compare`` (``runlog.read_series``) refuses a series with missing steps,
+naming them, and compares a series that is only cut short, with a warning.
 """
 
 from __future__ import annotations
@@ -18,21 +27,22 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import struct
 import threading
 import time
+import warnings
+from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 import schemas
 from cosim import __version__
+from cosim.mcapscan import McapScan, NotMcapError
 
 CHUNK_BYTES = 256 * 1024
 COMPRESSION = CompressionType.LZ4
@@ -53,7 +63,8 @@ class McapLog:
         self.path = Path(path)
         self.run = run
         self._fh = open(self.path, "wb")  # noqa: SIM115 (owned until close)
-        self.writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=compression)
+        # the data section's CRC too: damage outside the chunks (metadata, indexes) is then seen
+        self.writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=compression, enable_data_crcs=True)
         self.writer.start(profile="", library=f"cosim {__version__}")
         self._schemas = {name: self.writer.register_schema(f"cosim.{name}", "jsonschema", schemas.text(name))
                          for name in schemas.MESSAGES}
@@ -141,6 +152,15 @@ def record_stream(stream: BinaryIO, log: McapLog, flush_s: float = 0.05) -> Mcap
     return log
 
 
+def _scenario_metadata(init: bytes) -> dict[str, str] | None:
+    """The ``scenario`` metadata record from an init message's scenario (None if it has none)."""
+    try:
+        data = json.loads(init)["scenario"]
+        return {"name": str(data["scenario"]["name"]), "scenario": json.dumps(data)}
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
 def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, ready: threading.Event | None = None,
            stop: threading.Event | None = None, grace_s: float = 1.0, idle_timeout_s: float = 600.0) -> McapLog:
     """Record run ``run`` until its master says stop (plus ``grace_s`` for the byes), the master
@@ -162,11 +182,9 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
             end_at.append(time.monotonic() + grace_s)
         elif key.endswith("/init") and not saw_init.is_set():
             saw_init.set()
-            try:
-                data = json.loads(payload)["scenario"]
-                log_meta.append({"name": str(data["scenario"]["name"]), "scenario": json.dumps(data)})
-            except (ValueError, KeyError, TypeError):
-                pass
+            meta = _scenario_metadata(payload)
+            if meta is not None:
+                log_meta.append(meta)
 
     log_meta: list[dict[str, str]] = []
     bus.subscribe_raw(f"cosim/{run}/**", on_sample)
@@ -195,59 +213,63 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     return log
 
 
-MAGIC = b"\x89MCAP0\r\n"
-
-
 class RecordingError(ValueError):
     """A file that is not a cosim recording: one line, exit code 2."""
 
 
-def check_recording(path: str | Path) -> str:
-    """The run id of a cosim MCAP recording; :class:`RecordingError` for anything else."""
+class DamagedRecording(UserWarning):
+    """A recording read with parts of it skipped: the one line says which (``McapScan.describe``)."""
+
+
+def open_scan(path: str | Path) -> McapScan:
+    """A damage-tolerant pass over an MCAP file; :class:`RecordingError` if it is none."""
     p = Path(path)
     if not p.is_file():
         raise RecordingError(f"{p}: no such file")
-    with open(p, "rb") as fh:
-        head = fh.read(len(MAGIC))
-    if len(head) == 0:
+    if p.stat().st_size == 0:
         raise RecordingError(f"{p}: empty file, expected an MCAP recording")
-    if head != MAGIC:
-        raise RecordingError(f"{p}: not an MCAP file (it does not start with the MCAP magic bytes)")
-    for _schema, channel, _msg in read_messages(p):
-        if message_kind(channel.topic) is not None:
-            return channel.topic.split("/")[1]
-    raise RecordingError(f"{p}: no cosim messages in it (expected channels cosim/<run>/<participant>/<message>)")
-
-
-def read_messages(path: str | Path) -> Iterator[tuple[Schema | None, Channel, Message]]:
-    """Every message of a (possibly truncated) MCAP file, in file order, with plain mcap, one
-    chunk in memory at a time."""
-    with open(path, "rb") as fh:
-        yield from _read_messages(fh)
-
-
-def _read_messages(fh: BinaryIO) -> Iterator[tuple[Schema | None, Channel, Message]]:
-    schemas_by_id: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    reader = StreamReader(fh, emit_chunks=False)
     try:
-        for rec in reader.records:
-            if isinstance(rec, Schema):
-                schemas_by_id[rec.id] = rec
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, Message) and rec.channel_id in channels:
-                ch = channels[rec.channel_id]
-                yield schemas_by_id.get(ch.schema_id), ch, rec
-    except (McapError, EOFError, ValueError, OSError, struct.error):
-        return  # a truncated tail: everything before it was yielded
+        return McapScan(p)
+    except NotMcapError as exc:
+        raise RecordingError(str(exc)) from None
+
+
+def check_recording(path: str | Path) -> str:
+    """The run id of a cosim MCAP recording; :class:`RecordingError` for anything else."""
+    with open_scan(path) as scan:
+        for channel in list(scan.channels.values()):  # the summary's, when it is intact
+            if message_kind(channel.topic) is not None:
+                return channel.topic.split("/")[1]
+        for rec in scan.records():
+            if isinstance(rec, Channel) and message_kind(rec.topic) is not None:
+                return rec.topic.split("/")[1]
+            if isinstance(rec, Metadata) and rec.name == "cosim" and "run" in rec.metadata:
+                return rec.metadata["run"]  # its channels may all be lost to damage: the rest is still its
+    raise RecordingError(f"{path}: no cosim messages in it (expected channels cosim/<run>/<participant>/<message>)")
+
+
+def warn_damage(scan: McapScan, what: str) -> None:
+    """The reader's one-line warning, if anything was skipped; ``what``: what the reader did."""
+    text = scan.describe()
+    if text is not None:
+        warnings.warn(f"{text}; {what}", DamagedRecording, stacklevel=3)
+
+
+def read_messages(path: str | Path, what: str = "read the intact rest"
+                  ) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """Every intact message of a (possibly cut or damaged) MCAP file, in file order, one chunk
+    in memory at a time; having read to the end, a :class:`DamagedRecording` warning if anything
+    was skipped."""
+    with open_scan(path) as scan:
+        yield from scan.messages()
+        warn_damage(scan, what)
 
 
 def paced(path: str | Path, speed: float) -> Iterator[tuple[Schema | None, Channel, Message]]:
     """``read_messages`` at ``speed`` times the recorded pace (0: as fast as possible)."""
     start_wall = time.monotonic()
     start_log: int | None = None
-    for item in read_messages(path):
+    for item in read_messages(path, "replayed the intact rest"):
         if speed > 0:
             log_time = item[2].log_time
             start_log = log_time if start_log is None else start_log
@@ -257,26 +279,94 @@ def paced(path: str | Path, speed: float) -> Iterator[tuple[Schema | None, Chann
         yield item
 
 
-def recover(src: str | Path, dst: str | Path) -> int:
-    """Rewrite the readable part of ``src`` as a valid, indexed MCAP file; returns the count."""
-    count = 0
-    with open(dst, "wb") as fh:
-        writer = Writer(fh, chunk_size=CHUNK_BYTES, compression=CompressionType.LZ4)
-        writer.start(profile="", library=f"cosim {__version__} (recovered)")
+@dataclass
+class Recovery:
+    """What ``recover`` wrote: messages per channel saved and known lost, what else it kept."""
+
+    saved: Counter[str]
+    lost: Counter[str]
+    metadata: int
+    attachments: int
+    schemas: int
+    rebuilt_scenario: bool  # the scenario metadata was lost and is rebuilt from an init message
+    damage: str | None  # the one line on what was skipped, None for an intact file
+    uncounted: bool  # the file is cut and has no summary: what followed the cut is not counted
+    seconds: float
+
+    @property
+    def count(self) -> int:
+        return sum(self.saved.values())
+
+
+def recover(src: str | Path, dst: str | Path) -> Recovery:
+    """Rewrite every intact record of ``src`` as a valid, indexed MCAP file: messages (each of a
+    chunk whose CRC holds), schemas, channels, metadata, attachments (CRC checked); damaged
+    records are skipped and counted, per channel."""
+    began = time.perf_counter()
+    with open_scan(src) as scan, open(dst, "wb") as fh:
+        writer = Writer(fh, chunk_size=CHUNK_BYTES, compression=COMPRESSION, enable_data_crcs=True)
+        started = False
         schema_ids: dict[int, int] = {}
         channel_ids: dict[int, int] = {}
-        for schema, ch, msg in read_messages(src):
-            if ch.id not in channel_ids:
-                sid = 0
-                if schema is not None:
-                    if schema.id not in schema_ids:
-                        schema_ids[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-                    sid = schema_ids[schema.id]
-                channel_ids[ch.id] = writer.register_channel(ch.topic, ch.message_encoding, sid, dict(ch.metadata))
-            writer.add_message(channel_ids[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
-            count += 1
+        saved: Counter[int] = Counter()
+        kept = Counter[str]()
+        init_scenario: dict[str, str] | None = None
+
+        def schema(old: int) -> int:
+            if old not in schema_ids:
+                if old not in scan.schemas:
+                    return 0  # lost with its chunk, and no summary: the channel goes without
+                s = scan.schemas[old]
+                schema_ids[old] = writer.register_schema(s.name, s.encoding, s.data)
+            return schema_ids[old]
+
+        def channel(old: int) -> int:
+            if old not in channel_ids:
+                ch = scan.channels[old]
+                channel_ids[old] = writer.register_channel(ch.topic, ch.message_encoding, schema(ch.schema_id),
+                                                           dict(ch.metadata))
+            return channel_ids[old]
+
+        for rec in scan.records():
+            if not started:
+                writer.start(profile=rec.profile if isinstance(rec, Header) else "",
+                             library=f"cosim {__version__} (recovered)")
+                started = True
+            if isinstance(rec, Schema):
+                schema(rec.id)
+            elif isinstance(rec, Channel):
+                channel(rec.id)
+            elif isinstance(rec, Message):
+                writer.add_message(channel(rec.channel_id), rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                saved[rec.channel_id] += 1
+                if init_scenario is None and message_kind(scan.channels[rec.channel_id].topic) == "init":
+                    init_scenario = _scenario_metadata(rec.data)
+            elif isinstance(rec, Metadata):
+                writer.add_metadata(rec.name, dict(rec.metadata))
+                kept[rec.name] += 1
+                kept["metadata"] += 1
+            elif isinstance(rec, Attachment):
+                writer.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+                kept["attachments"] += 1
+        if not started:
+            writer.start(profile="", library=f"cosim {__version__} (recovered)")
+        if not kept["scenario"] and init_scenario is not None:  # lost to damage: the recorder's own second source
+            writer.add_metadata("scenario", init_scenario)
+            kept["metadata"] += 1
+            kept["rebuilt"] = 1
+        for cid in sorted(scan.channels):  # a channel whose every message was lost is still the run's
+            channel(cid)
+        for sid in sorted(scan.schemas):
+            schema(sid)
         writer.finish()
-    return count
+        names = {cid: scan.channels[cid].topic for cid in scan.channels}
+        lost = scan.lost()
+        return Recovery(Counter({names[c]: n for c, n in saved.items()}),
+                        Counter({names.get(c, f"channel {c}"): n for c, n in lost.items()}),
+                        kept["metadata"], kept["attachments"], len(schema_ids), bool(kept["rebuilt"]),
+                        scan.describe(),
+                        scan.cut and (scan.summary is None or scan.summary.statistics is None),
+                        time.perf_counter() - began)
 
 
 FIELD_UNITS = {"t": "t_s", "h": "h_s", "work": "work_J", "compute_s": "compute_s", "step_timeout_s": "step_timeout_s"}
@@ -551,19 +641,19 @@ def export(path: str | Path, csv_dir: str | Path | None = None, parquet_dir: str
     outs = [Path(d) for d in (csv_dir, parquet_dir) if d is not None]
     for d in outs:
         d.mkdir(parents=True, exist_ok=True)
-    total = _message_count(src)
-    size = src.stat().st_size
-    with tempfile.TemporaryDirectory(dir=outs[0], prefix=".export-") as tmp, open(src, "rb") as fh, \
+    with tempfile.TemporaryDirectory(dir=outs[0], prefix=".export-") as tmp, open_scan(src) as scan, \
             ThreadPoolExecutor(max(2, min(4, os.cpu_count() or 1))) as pool:
+        stats = scan.summary.statistics if scan.summary is not None else None
+        total = stats.message_count if stats is not None else 0
         out = _Exporter(src, None if csv_dir is None else Path(csv_dir), None if parquet_dir is None else Path(parquet_dir),
                         Path(tmp), pool)
         try:
-            for n, (_schema, channel, message) in enumerate(_read_messages(fh), 1):
+            for n, (_schema, channel, message) in enumerate(scan.messages(), 1):
                 if progress is not None:  # it draws a few times a second at most
                     if total:
                         progress(n, total)
                     else:
-                        progress(fh.tell(), size)
+                        progress(scan.position, scan.size)
                 kind = message_kind(channel.topic)
                 if kind is None:  # not a cosim channel: McapLog never writes one
                     continue
@@ -574,24 +664,14 @@ def export(path: str | Path, csv_dir: str | Path | None = None, parquet_dir: str
                     out.other(channel.topic, participant, message)
         finally:
             out.close()
-        return out.finish()
+        files = out.finish()
+        warn_damage(scan, "exported the intact rest")
+        return files
 
 
 def export_csv(path: str | Path, out_dir: str | Path, parquet: bool = False) -> list[Path]:
     """One CSV (or Parquet) table per channel (:func:`export`)."""
     return export(path, None if parquet else out_dir, out_dir if parquet else None)
-
-
-def _message_count(path: str | Path) -> int:
-    """The message count in the summary of an indexed file, 0 if it has none."""
-    from mcap.reader import make_reader
-
-    try:
-        with open(path, "rb") as fh:
-            summary = make_reader(fh).get_summary()
-    except Exception:  # noqa: BLE001 (no readable summary: a killed recorder's file)
-        return 0
-    return summary.statistics.message_count if summary is not None and summary.statistics is not None else 0
 
 
 def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
@@ -615,8 +695,10 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
     t: list[np.ndarray] = []
     identical: list[np.ndarray] = []
     diff: list[np.ndarray] = []
+    last_seq = 0
+    gap: int | None = None  # the first results message lost to damage
     try:
-        for _schema, channel, message in read_messages(path):
+        for _schema, channel, message in read_messages(path, "redrove the intact rest"):
             parts = channel.topic.split("/")
             if len(parts) != 4 or parts[2] != role or parts[3] not in ("init", "results"):
                 continue
@@ -625,6 +707,16 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
                     with contextlib.suppress(codec.DecodeError):
                         init = codec.decode("init", message.data)
                 continue
+            if message.sequence > last_seq + 1 and init is not None:  # messages lost to damage before this one
+                gap = last_seq + 1
+                if not seq:
+                    raise RecordingError(f"{path}: {role}/results messages {gap}-{message.sequence - 1} are lost to "
+                                         "damage: a redrive needs its records from the first on")
+                warnings.warn(f"{path}: {role}/results messages {gap}-{message.sequence - 1} are lost to damage: "
+                              f"redrove the records before them, none after (the {role}'s state after a gap is "
+                              "unknown)", DamagedRecording, stacklevel=2)
+                break
+            last_seq = message.sequence
             try:
                 msg = codec.decode("results", message.data)
                 rec = records.unpack(msg)
@@ -683,4 +775,4 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
     n = len(rows)
     return {"role": role, "overrides": list(overrides or []), "commands": n, "compared": n,
             "identical": int(cat["identical"].sum()), "max_abs_diff": float(cat["diff"].max()) if n else 0.0,
-            "per_command": rows}
+            "stopped_at_lost_message": gap, "per_command": rows}

@@ -23,14 +23,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from mcap.reader import make_reader
 from mcap.records import Metadata
-from mcap.stream_reader import StreamReader
 
 import schemas
 from cosim import __version__, codec, records
+from cosim.mcapscan import McapScan
 from cosim.participant import Participant, port_size
-from cosim.recording import McapLog, RecordingError, check_recording, read_messages
+from cosim.recording import McapLog, RecordingError, check_recording, open_scan, warn_damage
 from cosim.timeseries import DTYPE, INDEX, NAMES
 from schemas.messages import Announce, Message, Ready, Stop
 
@@ -155,25 +154,27 @@ class MonoRecording:
             raise self._error
 
 
-def _metadata(path: Path) -> dict[str, dict[str, str]]:
-    out: dict[str, dict[str, str]] = {}
-    try:  # an indexed file: the summary points at its metadata records
-        with open(path, "rb") as fh:
-            reader = make_reader(fh)
-            if reader.get_summary() is not None:
-                for rec in reader.iter_metadata():
-                    out[rec.name] = dict(rec.metadata)
-                return out
-    except Exception:  # noqa: BLE001 (no usable summary, e.g. a killed recorder's file: scan it)
-        out.clear()
-    with open(path, "rb") as fh:
-        try:
-            for item in StreamReader(fh, emit_chunks=True).records:
-                if isinstance(item, Metadata):
-                    out[item.name] = dict(item.metadata)
-        except Exception:  # noqa: BLE001 (a truncated tail: keep what was read)
-            pass
-    return out
+def _metadata(path: Path) -> tuple[dict[str, dict[str, str]], str | None]:
+    """The metadata records that check out (chunks skipped unread: a damaged one is reported by
+    the pass over the messages), and what was found damaged."""
+    with open_scan(path) as scan:
+        meta = {rec.name: dict(rec.metadata) for rec in scan.records(decompress=False) if isinstance(rec, Metadata)}
+        return meta, scan.describe() if scan.damage else None
+
+
+def _json(path: Path, meta: dict[str, dict[str, str]], name: str) -> Any:
+    try:
+        return json.loads(meta[name][name])
+    except (KeyError, ValueError) as exc:
+        raise RecordingError(f"{path}: the {name} metadata is damaged ({type(exc).__name__}: {str(exc)[:80]})") from None
+
+
+def _ranges(missing: np.ndarray) -> str:
+    """Steps as ranges, "3-7, 12" (the first few)."""
+    breaks = np.flatnonzero(np.diff(missing) != 1)
+    starts, ends = np.r_[missing[0], missing[breaks + 1]], np.r_[missing[breaks], missing[-1]]
+    shown = [f"{a}-{b}" if b > a else f"{a}" for a, b in zip(starts[:4], ends[:4], strict=True)]
+    return ", ".join(shown) + (f" and {len(starts) - 4} more gaps" if len(starts) > 4 else "")
 
 
 def load_series(path: str | Path) -> np.ndarray:
@@ -234,33 +235,18 @@ def _expected_steps(scenario: dict[str, Any], monolithic: bool) -> int:
         return 1024
 
 
-def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str, Any]]:
-    """Time series, summary and scenario of a recording, mono or co-simulation, in one pass over
-    its messages, memory bounded by the series itself.
-
-    The summary holds what ``cosim compare`` needs (macro step, scheme, mean iterations, energy
-    residual from the participants' interface work); a mono recording adds its own."""
-    p = Path(path)
-    run = check_recording(p)
-    meta = _metadata(p)
-    if "scenario" not in meta:
-        raise RecordingError(f"{p}: no scenario metadata (expected a recording written by cosim {__version__})")
-    scenario = json.loads(meta["scenario"]["scenario"])
-    monolithic = meta.get("cosim", {}).get("kind") == "monolithic"
-    expected = _expected_steps(scenario, monolithic)
-    names = ("robot", "workpiece")
-    table = _Table(expected, names)
-    columns: dict[str, np.ndarray] = {}
-    initial: dict[str, list[float]] = {}
-    for _schema, channel, msg in read_messages(p):
+def _fill(p: Path, run: str, scan: McapScan, expected: int, table: _Table, columns: dict[str, np.ndarray],
+          initial: dict[str, list[float]]) -> None:
+    """The rows, announced columns and initial values from the recording's intact messages."""
+    for _schema, channel, msg in scan.messages():
         parts = channel.topic.split("/")
-        if len(parts) != 4 or parts[1] != run or parts[2] not in names:
+        if len(parts) != 4 or parts[1] != run or parts[2] not in table.seen:
             continue
         name, kind = parts[2], parts[3]
         try:
             if kind == "results":
                 if name not in columns:
-                    continue  # without its announce the columns are unknown: reported below
+                    continue  # without its announce the columns are unknown: reported by the caller
                 rec = records.unpack(codec.decode("results", msg.data, run))
                 if rec.dtype["observe"].shape != (len(columns[name]),):
                     raise RecordingError(f"{p}: {channel.topic} message {msg.sequence}: n_observe = "
@@ -279,12 +265,44 @@ def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str,
                 initial.setdefault(name, codec.decode("ready", msg.data, run).observe)
         except (codec.DecodeError, records.RecordError, KeyError) as exc:
             raise RecordingError(f"{p}: {channel.topic} message {msg.sequence}: {exc}") from None
+
+
+def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str, Any]]:
+    """Time series, summary and scenario of a recording, mono or co-simulation, in one pass over
+    its messages, memory bounded by the series itself.
+
+    The summary holds what ``cosim compare`` needs (macro step, scheme, mean iterations, energy
+    residual from the participants' interface work); a mono recording adds its own. Of a damaged
+    recording, the intact steps from 0 on (with a warning) if no step is missing before them;
+    a step missing in the middle is an error that names it."""
+    p = Path(path)
+    run = check_recording(p)
+    meta, damage = _metadata(p)
+    if "scenario" not in meta:
+        if damage is not None:
+            raise RecordingError(f"no scenario metadata in a damaged recording: {damage}")
+        raise RecordingError(f"{p}: no scenario metadata (expected a recording written by cosim {__version__})")
+    scenario = _json(p, meta, "scenario")
+    monolithic = meta.get("cosim", {}).get("kind") == "monolithic"
+    expected = _expected_steps(scenario, monolithic)
+    names = ("robot", "workpiece")
+    table = _Table(expected, names)
+    columns: dict[str, np.ndarray] = {}
+    initial: dict[str, list[float]] = {}
+    with open_scan(p) as scan:
+        _fill(p, run, scan, expected, table, columns, initial)
+    said = scan.describe()
+    why = "" if said is None else f" (the recording is damaged: {said})"
     if set(columns) != set(names) or set(initial) != set(names):
-        raise RecordingError(f"{p}: no announce and ready of both robot and workpiece in run {run!r}")
+        raise RecordingError(f"{p}: no announce and ready of both robot and workpiece in run {run!r}{why}")
     steps = min(int(table.seen[name].sum()) for name in names)
     for name in names:
         if not table.seen[name][:steps].all():
-            raise RecordingError(f"{p}: the {name} results of run {run!r} are not contiguous from step 0")
+            top = int(np.flatnonzero(table.seen[name]).max())
+            missing = np.flatnonzero(~table.seen[name][:top])
+            raise RecordingError(f"{p}: the {name} results of run {run!r} miss steps {_ranges(missing)} (of 0-{top}); "
+                                 f"compare needs every step from 0 on{why}")
+    warn_damage(scan, f"compared the intact steps 0-{steps}")
     rows = table.rows[:steps + 1]
     for name in names:
         rows[0, columns[name]] = initial[name]
@@ -302,5 +320,5 @@ def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str,
     if monolithic:
         summary["scheme"] = None
     if "summary" in meta:
-        summary.update(json.loads(meta["summary"]["summary"]))
+        summary.update(_json(p, meta, "summary"))
     return series, summary, scenario
