@@ -472,14 +472,15 @@ class McapScan:
         parts = ch.topic.split("/")
         return "/".join(parts[2:]) if len(parts) == 4 and parts[0] == "cosim" else ch.topic
 
-    def describe(self) -> str | None:
-        """One line on what was skipped (after a full pass), None for an intact file."""
+    def describe(self, counts: bool = True) -> str | None:
+        """One line on what was skipped, None for an intact file; ``counts``: with the messages
+        lost per channel (only after a full pass over the messages)."""
         parts: list[str] = []
         if self.damage:
             shown = ", ".join(str(d) for d in self.damage[:3])
             more = f" and {len(self.damage) - 3} more" if len(self.damage) > 3 else ""
             parts.append(f"{len(self.damage)} damaged part{'s' if len(self.damage) > 1 else ''} skipped: {shown}{more}")
-        lost = self.lost()
+        lost = self.lost() if counts else Counter()
         if lost:
             per = ", ".join(f"{self.topic(c)} {n}" for c, n in sorted(lost.items()))
             parts.append(f"{sum(lost.values())} messages lost ({per})")

@@ -697,8 +697,9 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
     diff: list[np.ndarray] = []
     last_seq = 0
     gap: int | None = None  # the first results message lost to damage
+    scan = open_scan(path)
     try:
-        for _schema, channel, message in read_messages(path, "redrove the intact rest"):
+        for _schema, channel, message in scan.messages():
             parts = channel.topic.split("/")
             if len(parts) != 4 or parts[2] != role or parts[3] not in ("init", "results"):
                 continue
@@ -761,10 +762,16 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
             t.append(rec["t"].copy())
             identical.append(same)
             diff.append(worst)
+        else:
+            warn_damage(scan, "redrove the intact records")
     finally:
+        scan.close()
         if model is not None:
             model.close()
     if init is None:
+        said = scan.describe(counts=False)
+        if said is not None:
+            raise RecordingError(f"no init message for {role!r} in a damaged recording: {said}")
         raise RecordingError(f"{path}: no init message for {role!r}; recorded participants are the ones to redrive")
     cat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in
            (("seq", seq), ("step", step), ("iteration", iteration), ("t", t), ("identical", identical),

@@ -159,7 +159,7 @@ def _metadata(path: Path) -> tuple[dict[str, dict[str, str]], str | None]:
     the pass over the messages), and what was found damaged."""
     with open_scan(path) as scan:
         meta = {rec.name: dict(rec.metadata) for rec in scan.records(decompress=False) if isinstance(rec, Metadata)}
-        return meta, scan.describe() if scan.damage else None
+        return meta, scan.describe(counts=False) if scan.damage else None
 
 
 def _json(path: Path, meta: dict[str, dict[str, str]], name: str) -> Any:
@@ -280,7 +280,8 @@ def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str,
     meta, damage = _metadata(p)
     if "scenario" not in meta:
         if damage is not None:
-            raise RecordingError(f"no scenario metadata in a damaged recording: {damage}")
+            raise RecordingError(f"no scenario metadata in a damaged recording (cosim recover rebuilds it from an "
+                                 f"init message, if one survived): {damage}")
         raise RecordingError(f"{p}: no scenario metadata (expected a recording written by cosim {__version__})")
     scenario = _json(p, meta, "scenario")
     monolithic = meta.get("cosim", {}).get("kind") == "monolithic"
