@@ -688,18 +688,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 _WARNINGS: list[str] = []
+_show_warning = warnings.showwarning
 
 
 def _keep_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
                   file: Any = None, line: str | None = None) -> None:
-    _WARNINGS.append(f"warning: {message}")  # one line each, said once the command is done
+    if category.__name__ == "DamagedRecording":  # cosim.recording's: one line, said once the command is done
+        _WARNINGS.append(f"warning: {message}")
+    else:
+        _show_warning(message, category, filename, lineno, file, line)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    warnings.showwarning = _keep_warning
     if argv and argv[0] in PROCESS_COMMANDS:
         return _process_command(argv[0], argv[1:])
+    warnings.showwarning = _keep_warning
+    _WARNINGS.clear()
     try:
         args = build_parser().parse_args(argv)
         code = int(args.func(args))

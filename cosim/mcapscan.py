@@ -129,6 +129,8 @@ def _parse(op: int, body: bytes | memoryview) -> McapRecord:
         raise _BadRecordError(f"{_NAMES[op]}: a field runs past the record's end ({type(exc).__name__})") from None
     except UnicodeDecodeError:
         raise _BadRecordError(f"{_NAMES[op]}: a text field is not UTF-8") from None
+    # the spec allows trailing bytes for fields of later versions, but the mcap writers of this
+    # project write none, and a length grown by damage would otherwise swallow the records after it
     if stream.count != len(body):
         raise _BadRecordError(f"{_NAMES[op]}: {len(body) - stream.count} bytes left over after its fields")
     return rec

@@ -59,12 +59,15 @@ def message_kind(key: str) -> str | None:
 class McapLog:
     """An MCAP file of bus messages; ``add`` is thread-safe and cheap, ``drain`` writes."""
 
-    def __init__(self, path: str | Path, run: str, compression: CompressionType = COMPRESSION) -> None:
+    def __init__(self, path: str | Path, run: str, compression: CompressionType = COMPRESSION,
+                 data_crc: bool = False) -> None:
+        """``data_crc``: the data section's CRC too, so that damage outside the chunks (header,
+        metadata, indexes) is seen; a second crc32 over every byte (1 GB/s here), so only where
+        the writer is off the run's critical path: the recorder's process, not mono's thread."""
         self.path = Path(path)
         self.run = run
         self._fh = open(self.path, "wb")  # noqa: SIM115 (owned until close)
-        # the data section's CRC too: damage outside the chunks (metadata, indexes) is then seen
-        self.writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=compression, enable_data_crcs=True)
+        self.writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=compression, enable_data_crcs=data_crc)
         self.writer.start(profile="", library=f"cosim {__version__}")
         self._schemas = {name: self.writer.register_schema(f"cosim.{name}", "jsonschema", schemas.text(name))
                          for name in schemas.MESSAGES}
@@ -124,8 +127,8 @@ class McapLog:
 
 
 def open_log(path: Path, run: str, scenario_file: Path | None, scenario: dict[str, Any] | None) -> McapLog:
-    """An MCAP log of run ``run`` with the version and scenario as metadata and the file attached."""
-    log = McapLog(path, run)
+    """The recorder's MCAP log of run ``run`` with the version and scenario as metadata and the file attached."""
+    log = McapLog(path, run, data_crc=True)
     log.metadata("cosim", {"version": __version__, "run": run, "schema_version": str(schemas.SCHEMA_VERSION)})
     if scenario is not None:
         log.metadata("scenario", {"name": str(scenario["scenario"]["name"]), "scenario": json.dumps(scenario)})
@@ -167,7 +170,7 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     leaves, or ``stop`` is set."""
     from cosim.transport import Bus
 
-    log = McapLog(out, run)
+    log = McapLog(out, run, data_crc=True)
     log.metadata("cosim", {"version": __version__, "run": run, "schema_version": str(schemas.SCHEMA_VERSION)})
     if scenario_file is not None:
         log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())

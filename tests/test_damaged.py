@@ -260,3 +260,59 @@ def test_a_damaged_recording(variant: str, original: Original, tmp_path: Path) -
     assert (done["compare"].returncode == 0) is comparable(want, scenario_kept), done["compare"].stderr
     if variant == "cut-at-a-chunk-end":  # undamaged but cut short: everything before the cut, compared
         assert proc.returncode == 0 and "miss steps" not in proc.stderr
+
+
+def test_no_damage_lets_a_changed_message_through(original: Original, tmp_path: Path) -> None:
+    """Many more damages, in this process (the scanner alone): flipped bytes, zeroed, random and
+    inserted stretches, cuts, a damaged magic; every message passed on is one of the original's,
+    bit for bit, and nothing raises but the one-line errors."""
+    import warnings
+
+    from cosim import recording
+    from cosim.mcapscan import McapScan
+
+    messages = {(topic, seq): data for c in original.chunks for topic, seq, data in c.messages}
+    path = tmp_path / "fuzzed.mcap"
+    for seed in range(36):
+        rng = random.Random(seed)
+        d = bytearray(original.data)
+        at = rng.randrange(len(d))
+        kind = ("flip", "zero", "random", "insert", "cut", "magic")[seed % 6]
+        if kind == "flip":
+            for o in rng.sample(range(len(d)), rng.choice([1, 3, 30])):
+                d[o] ^= rng.randrange(1, 256)
+        elif kind in ("zero", "random"):
+            n = min(rng.choice([1, 9, 4 * KiB, 64 * KiB]), len(d) - at)
+            d[at:at + n] = bytes(n) if kind == "zero" else rng.randbytes(n)
+        elif kind == "insert":
+            d[at:at] = rng.randbytes(rng.randrange(1, 300))
+        elif kind == "cut":
+            del d[at:]
+        else:
+            d[rng.randrange(8)] ^= 0xFF
+        path.write_bytes(d)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                with McapScan(path) as scan:
+                    for _schema, channel, message in scan.messages():
+                        assert messages[(channel.topic, message.sequence)] == message.data, (seed, kind)
+                    scan.describe()
+                recording.recover(path, tmp_path / "fuzzed.recovered.mcap")
+            except ValueError as exc:  # NotMcapError, RecordingError: the CLI's one line
+                assert "\n" not in str(exc), (seed, kind)
+
+
+def test_damage_outside_the_chunks_is_seen_by_the_data_section_crc(original: Original, tmp_path: Path) -> None:
+    """A digit changed in the scenario metadata still parses as text and as JSON; only the data
+    section's CRC (the recorder writes it) tells: every reader warns, recover says so."""
+    d = bytearray(original.data)
+    part = original.metadata["scenario"][0]
+    at = d.index(b'"mass_kg": 1000.0', part.start) + len(b'"mass_kg": ')
+    assert at < part.end
+    d[at] ^= 0x03  # "1000.0" -> "2000.0"
+    path = tmp_path / "metadata.mcap"
+    path.write_bytes(d)
+    proc = cli("recover", path, "--out", tmp_path / "recovered.mcap")
+    assert proc.returncode == 0 and "data section CRC mismatch" in proc.stderr, proc.stderr
+    assert int(proc.stdout.split()[1]) == sum(original.counts.values())  # no message lost
