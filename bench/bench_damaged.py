@@ -1,5 +1,6 @@
 """``cosim recover`` on damaged copies of a recording: N bytes flipped at seeded offsets, a zeroed
-64 KiB block in the middle, a cut in the middle; what it saved and dropped, and how long it took.
+64 KiB block in the middle, a cut in the middle; what it saved and dropped, how long it took, and
+how long the reading alone takes (``cosim.mcapscan`` over every message, best of 3, in process).
 
     python bench/bench_damaged.py RUN.mcap [--flips 1,10,100,1000] [--seed 0]
 
@@ -15,7 +16,12 @@ import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from cosim.mcapscan import McapScan  # noqa: E402
 
 
 def variants(data: bytes, flips: list[int], seed: int) -> dict[str, bytes]:
@@ -32,6 +38,18 @@ def variants(data: bytes, flips: list[int], seed: int) -> dict[str, bytes]:
     return out
 
 
+def scan_time(path: Path) -> float:
+    best = float("inf")
+    for _ in range(3):
+        began = time.perf_counter()
+        with warnings.catch_warnings(), McapScan(path) as scan:
+            warnings.simplefilter("ignore")
+            for _item in scan.messages():
+                pass
+        best = min(best, time.perf_counter() - began)
+    return best
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("mcap", type=Path)
@@ -40,8 +58,8 @@ def main() -> int:
     args = ap.parse_args()
     data = args.mcap.read_bytes()
     print(f"{args.mcap}: {len(data) / 1e6:.1f} MB\n")
-    print("| damage | saved | dropped | recover's time [s] | process [s] |")
-    print("|---|---|---|---|---|")
+    print("| damage | saved | dropped | recover's time [s] | process [s] | scan alone [s] |")
+    print("|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for name, blob in variants(data, [int(n) for n in args.flips.split(",")], args.seed).items():
             src = Path(tmp) / "damaged.mcap"
@@ -56,7 +74,7 @@ def main() -> int:
                 print(f"| {name} | exit {proc.returncode}: {proc.stderr.strip()[:120]} | | | {wall:.2f} |")
                 continue
             dropped = m[3] + (" + the cut's tail" if m[4] else "")
-            print(f"| {name} | {m[1]} | {dropped} | {m[2]} | {wall:.2f} |")
+            print(f"| {name} | {m[1]} | {dropped} | {m[2]} | {wall:.2f} | {scan_time(src):.2f} |")
     return 0
 
 
