@@ -388,6 +388,9 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
     src, _run = _recording(args.mcap)
     dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
+    if dst.exists() and dst.samefile(src):
+        raise UserError(f"recover: --out {dst} is the damaged file itself; expected another path (it is read "
+                        "while the recovered file is written)")
     try:
         r = recording.recover(src, dst)
     except OSError as exc:

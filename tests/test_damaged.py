@@ -316,3 +316,11 @@ def test_damage_outside_the_chunks_is_seen_by_the_data_section_crc(original: Ori
     proc = cli("recover", path, "--out", tmp_path / "recovered.mcap")
     assert proc.returncode == 0 and "data section CRC mismatch" in proc.stderr, proc.stderr
     assert int(proc.stdout.split()[1]) == sum(original.counts.values())  # no message lost
+
+
+def test_recover_does_not_write_over_its_input(original: Original, tmp_path: Path) -> None:
+    path = tmp_path / "run.mcap"
+    path.write_bytes(original.data[: len(original.data) // 2])
+    proc = cli("recover", path, "--out", tmp_path / "." / "run.mcap")
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "the damaged file itself" in proc.stderr
+    assert path.read_bytes() == original.data[: len(original.data) // 2]
