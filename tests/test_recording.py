@@ -168,8 +168,10 @@ def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -
                                start_new_session=True)
         procs.append(rec)
         assert rec.stdout is not None and rec.stdout.readline().startswith(b"recording")
-        for role in ("robot", "workpiece"):
-            procs.append(subprocess.Popen([PY, "-m", f"{role}_node", "--run", "rec", "--connect", endpoint], env=env,
+        own = f"tcp/127.0.0.1:{free_port()}"  # the participants wired to each other, as cosim launch does
+        for role, wire in (("robot", ["--listen", own]), ("workpiece", ["--connect", own])):
+            procs.append(subprocess.Popen([PY, "-m", f"{role}_node", "--run", "rec", "--connect", endpoint, *wire],
+                                          env=env,
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                           start_new_session=True))
         deadline = time.monotonic() + 120
