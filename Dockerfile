@@ -1,28 +1,37 @@
-# syntax=docker/dockerfile:1
 # One image for the router, the master, the robot and the workpiece (docker-compose.yml;
-# docs/deployment.md). Build: docker build -t cosim-milling .   Keep the Rerun viewer binary
-# (280 MB, only needed to open a viewer window from inside a container): --build-arg WITH_VIEWER=1
+# docs/deployment.md, "The image"). Build: docker build -t cosim-milling .
+# Without a registry or behind a TLS-intercepting proxy: deploy/base-image.sh makes a base image
+# locally, then --build-arg PYTHON_IMAGE=<it> --network=host (docs/deployment.md, "Offline").
+# No "# syntax=" line: BuildKit would pull its frontend image for it, which fails offline.
 ARG PYTHON_IMAGE=python:3.11-slim
 
 # --- builder: a virtual environment with the project and its dependencies ----------------------
 # Every dependency ships manylinux wheels for Python 3.11, so no compiler is needed even here; the
 # stage exists so that pip, its cache and the sources stay out of the runtime image.
 FROM ${PYTHON_IMAGE} AS builder
+# extras of pyproject.toml to add, comma-separated (view, report, export): a node needs none
+ARG EXTRAS=
+# with the view extra: keep the Rerun viewer executable (280 MB, only to open a viewer window
+# from inside a container); the SDK (save, serve, connect) is in rerun_bindings either way
 ARG WITH_VIEWER=0
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /src
+# the dependencies in a layer of their own: editing the sources does not download them again
 COPY pyproject.toml README.md ./
+RUN pip install --only-binary=:all: $(python -c 'import tomllib; print(*tomllib.load(open("pyproject.toml", "rb"))["project"]["dependencies"])')
 COPY cosim cosim
 COPY robot_node robot_node
 COPY workpiece_node workpiece_node
 COPY master_node master_node
 COPY schemas schemas
-# The Rerun SDK (logging, save to .rrd, serve, connect) lives in rerun_bindings; rerun_cli/rerun
-# is the viewer executable (280 MB), which only `--rerun spawn` starts.
-RUN pip install --only-binary=:all: . \
- && if [ "$WITH_VIEWER" != "1" ]; then rm -f /opt/venv/lib/python3.11/site-packages/rerun_cli/rerun; fi
+# then out of the runtime venv: pip and setuptools (nothing installs at run time; extend the builder
+# stage or pass EXTRAS instead), the test suites of the dependencies (numba's, numpy's: 33 MB)
+RUN pip install --only-binary=:all: ".${EXTRAS:+[$EXTRAS]}" \
+ && if [ "$WITH_VIEWER" != "1" ]; then rm -f /opt/venv/lib/python3.11/site-packages/rerun_cli/rerun; fi \
+ && python -m pip uninstall --yes --quiet pip setuptools \
+ && find /opt/venv/lib/python3.11/site-packages -mindepth 2 -type d -name tests -prune -exec rm -rf {} +
 
 # --- runtime --------------------------------------------------------------------------------------
 FROM ${PYTHON_IMAGE} AS runtime

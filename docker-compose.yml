@@ -16,7 +16,12 @@ x-image: &image
   image: ${COSIM_IMAGE:-cosim-milling:latest}
   build:
     context: .
+    # without a registry or behind a TLS-intercepting proxy (docs/deployment.md, "Offline"):
+    # COSIM_PYTHON_IMAGE=<the image deploy/base-image.sh made> COSIM_BUILD_NETWORK=host
+    network: ${COSIM_BUILD_NETWORK:-default}
     args:
+      PYTHON_IMAGE: ${COSIM_PYTHON_IMAGE:-python:3.11-slim}
+      EXTRAS: ${COSIM_EXTRAS:-}
       WITH_VIEWER: ${COSIM_WITH_VIEWER:-0}
   init: true
   restart: "no"
@@ -37,6 +42,8 @@ x-node-env: &node-env
   # through the router alone
   COSIM_LISTEN: ${COSIM_NODE_LISTEN:-}
 
+# master, robot and workpiece; a per-run secret for all three goes here (`secrets: [name]`, with
+# the top-level `secrets:` block at the end of the file) and its in-container path in x-node-env
 x-node: &node
   <<: *image
   healthcheck:

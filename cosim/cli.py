@@ -17,6 +17,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from cosim import __version__
+from cosim.extras import MissingExtraError, require
 from cosim.progress import Progress
 from cosim.rundir import write_json, write_run_dir
 from cosim.scenario import Scenario, ScenarioError, load
@@ -108,6 +109,7 @@ def cmd_forces(args: argparse.Namespace) -> int:
     sc = _scenario(args)
     if not args.revolutions > 0:
         raise UserError(f"--revolutions = {args.revolutions}: expected a positive number")
+    require("pyarrow", "cosim forces --csv")
     from workpiece_node import analytic
     from workpiece_node.forces import COLUMNS, RigidCut
 
@@ -207,6 +209,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    require("matplotlib", "cosim report")
     from cosim import report
 
     try:
@@ -395,6 +398,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from cosim import recording
 
+    require("pyarrow", "cosim export")
     src, _run = _recording(args.mcap)
     if not args.csv and not args.parquet:
         raise UserError("export: say where to: --csv DIR and/or --parquet DIR")
@@ -427,6 +431,8 @@ def _open_view(args: argparse.Namespace, run: str) -> Any:
 def cmd_replay(args: argparse.Namespace) -> int:
     from cosim import recording
 
+    if args.rerun:
+        require("rerun", "--rerun")
     src, run = _recording(args.mcap)
     if args.redrive:
         return _redrive(src, args)
@@ -494,6 +500,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     from cosim.observer import lower_priority, read_frames
     from cosim.transport import check_run_id
 
+    require("rerun", "cosim view")
     run = check_run_id(args.run)
     lower_priority(args.nice)  # an observer: under load the run's own processes get the cores first
     view = _open_view(args, run)
@@ -683,7 +690,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return int(args.func(args))
-    except (UserError, ScenarioError) as exc:
+    except (UserError, ScenarioError, MissingExtraError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ValueError as exc:  # a bad Zenoh setting in the environment (COSIM_LEASE_S, COSIM_TLS_*, ...)

@@ -34,6 +34,7 @@ from pathlib import Path
 
 from cosim import codec
 from cosim.algorithms import CouplingError
+from cosim.extras import missing
 from cosim.progress import Progress
 from cosim.rundir import write_json, write_run_dir
 from cosim.scenario import ScenarioError, load
@@ -198,9 +199,11 @@ def main(argv: list[str] | None = None) -> int:
         observers.append(Feed("recorder", ["record", "--stdin", "--run", bus.run, "--out", args.record, "--scenario",
                                            args.scenario, "--scenario-json", str(out / "scenario.json"), "--nice", "10"]))
     if args.rerun:
-        from cosim.liveview import SINKS
+        problem = missing("rerun")  # the view extra: a node image runs without it
+        if problem is None:
+            from cosim.liveview import SINKS
 
-        problem = None if args.rerun[0] in SINKS else f"expected one of {', '.join(SINKS)}"
+            problem = None if args.rerun[0] in SINKS else f"expected one of {', '.join(SINKS)}"
         if args.reference and not Path(args.reference).exists():
             problem = f"--reference {args.reference}: no such run directory or recording"
         if problem:
