@@ -268,6 +268,11 @@ def main(argv: list[str] | None = None) -> int:
         reason, code = "interrupted", 130
     finally:
         finishing[0] = True
+        if threading.current_thread() is threading.main_thread():
+            # ignored for good, not by on_sigterm: Python resets its handlers to the default while
+            # the interpreter shuts down, and compose's stop, sent when robot or workpiece exit
+            # first, then killed a finished master (exit 143; seen under load in deploy/e2e.sh)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
             bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
             deadline = time.monotonic() + (2.0 if code == 0 else 0.0 if network_gone else 0.5)
