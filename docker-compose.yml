@@ -17,7 +17,7 @@ x-image: &image
   build:
     context: .
     # without a registry or behind a TLS-intercepting proxy (docs/deployment.md, "Offline"):
-    # COSIM_PYTHON_IMAGE=<the image deploy/base-image.sh made> COSIM_BUILD_NETWORK=host
+    # COSIM_PYTHON_IMAGE=<the image deploy/base-image.sh made> COSIM_BUILD_NETWORK=host DOCKER_BUILDKIT=0
     network: ${COSIM_BUILD_NETWORK:-default}
     args:
       PYTHON_IMAGE: ${COSIM_PYTHON_IMAGE:-python:3.11-slim}
