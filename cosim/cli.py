@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from cosim import __version__
+from cosim.extras import MissingExtraError, require
 from cosim.progress import Progress
 from cosim.rundir import SWEEP_FILES, prepare_out, write_json, write_run_dir
 from cosim.scenario import Scenario, ScenarioError, load
@@ -101,6 +102,7 @@ def cmd_forces(args: argparse.Namespace) -> int:
     sc = _scenario(args)
     if not args.revolutions > 0:
         raise UserError(f"--revolutions = {args.revolutions}: expected a positive number")
+    require("pyarrow", "cosim forces --csv")
     from workpiece_node import analytic
     from workpiece_node.forces import COLUMNS, RigidCut
 
@@ -201,6 +203,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    require("matplotlib", "cosim report")
     from cosim import report
 
     try:
@@ -440,6 +443,7 @@ def cmd_recover(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from cosim import recording
 
+    require("pyarrow", "cosim export")
     src, _run = _recording(args.mcap)
     if not args.csv and not args.parquet:
         raise UserError("export: say where to: --csv DIR and/or --parquet DIR")
@@ -472,6 +476,8 @@ def _open_view(args: argparse.Namespace, run: str) -> Any:
 def cmd_replay(args: argparse.Namespace) -> int:
     from cosim import recording
 
+    if args.rerun:
+        require("rerun", "--rerun")
     src, run = _recording(args.mcap)
     if args.redrive:
         return _redrive(src, args)
@@ -539,6 +545,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     from cosim.observer import lower_priority, read_frames
     from cosim.transport import check_run_id
 
+    require("rerun", "cosim view")
     run = check_run_id(args.run)
     lower_priority(args.nice)  # an observer: under load the run's own processes get the cores first
     view = _open_view(args, run)
@@ -758,7 +765,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for line in _WARNINGS:  # a failed command says its one error line only
             print(line, file=sys.stderr)
         return code
-    except (UserError, ScenarioError) as exc:
+    except (UserError, ScenarioError, MissingExtraError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except ValueError as exc:  # a bad Zenoh setting or run key in the environment (COSIM_LEASE_S, COSIM_KEY_FILE, ...)

@@ -33,6 +33,7 @@ from pathlib import Path
 
 from cosim import auth, codec
 from cosim.algorithms import CouplingError
+from cosim.extras import missing
 from cosim.progress import Progress, Reminder
 from cosim.rundir import prepare_out, write_json, write_run_dir
 from cosim.scenario import ScenarioError, load
@@ -225,9 +226,11 @@ def _main(argv: list[str] | None) -> int:
         observers.append(Feed("recorder", ["record", "--stdin", "--run", bus.run, "--out", args.record, "--scenario",
                                            args.scenario, "--scenario-json", str(out / "scenario.json"), "--nice", "10"]))
     if args.rerun:
-        from cosim.liveview import SINKS
+        problem = missing("rerun")  # the view extra: a node image runs without it
+        if problem is None:
+            from cosim.liveview import SINKS
 
-        problem = None if args.rerun[0] in SINKS else f"expected one of {', '.join(SINKS)}"
+            problem = None if args.rerun[0] in SINKS else f"expected one of {', '.join(SINKS)}"
         if args.reference and not Path(args.reference).exists():
             problem = f"--reference {args.reference}: no such run directory or recording"
         if problem:
@@ -301,6 +304,11 @@ def _main(argv: list[str] | None) -> int:
         finishing[0] = True
         if watchdog is not None:
             watchdog.stop()
+        if threading.current_thread() is threading.main_thread():
+            # ignored for good, not by on_sigterm: Python resets its handlers to the default while
+            # the interpreter shuts down, and compose's stop, sent when robot or workpiece exit
+            # first, then killed a finished master (exit 143; seen under load in deploy/e2e.sh)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
         try:
             bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
             deadline = time.monotonic() + (2.0 if code == 0 else 0.0 if network_gone else 0.5)
