@@ -18,12 +18,17 @@ import numpy as np
 
 from cosim import __version__
 from cosim.progress import Progress
-from cosim.rundir import write_json, write_run_dir
+from cosim.rundir import write_json
 from cosim.scenario import Scenario, ScenarioError, load
 
 
 class UserError(Exception):
     """A mistake in the command line or its inputs: printed as one line, exit code 2."""
+
+
+class RunFailedError(Exception):
+    """A run that cannot go on for a reason found while running (an output that cannot be
+    written): printed as one line, exit code 1."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -51,33 +56,40 @@ def _add_endpoints(p: argparse.ArgumentParser, prefix: str = "") -> None:
 
 def cmd_mono(args: argparse.Namespace) -> int:
     sc = _scenario(args)
-    from cosim import monolithic
+    from cosim import interrupts, monolithic
 
     out = Path(args.out)
-    write_run_dir(out, sc)
-    progress = Progress("mono", sc.n_steps, enabled=not args.quiet)
-    recording = None
+    _writable(out)
+    run_id = None
     if not args.no_record:
         import uuid
 
-        from cosim.runlog import FILENAME, MonoRecording
         from cosim.transport import check_run_id
 
         try:
             run_id = check_run_id(args.run) if args.run else f"mono-{uuid.uuid4().hex[:8]}"
         except ValueError as exc:
             raise UserError(f"--run: {exc}") from None
-        from master_node.harness import participant_class
-
-        recording = MonoRecording(out / FILENAME, run_id, sc.data, Path(sc.source) if sc.source else None,
-                                  sc.micro_step, {r: participant_class(r) for r in ("robot", "workpiece")})
+    interrupts.install()
+    _begin(out, sc, "monolithic")
+    progress = Progress("mono", sc.n_steps, enabled=not args.quiet)
+    recording = None
+    incomplete: list[dict[str, str]] = []
+    tally = monolithic.MonoTally()
+    status, reason, code = "ok", "run complete", 0
     try:
-        result = monolithic.run(sc, out, progress=progress, sink=recording.add if recording else None)
-    except BaseException:
-        if recording is not None:
-            recording.close(status="error", reason="interrupted")
-        raise
+        if run_id is not None:
+            from cosim.runlog import FILENAME, MonoRecording
+            from master_node.harness import participant_class
+
+            recording = MonoRecording(out / FILENAME, run_id, sc.data, Path(sc.source) if sc.source else None,
+                                      sc.micro_step, {r: participant_class(r) for r in ("robot", "workpiece")})
+        monolithic.run(sc, out, progress=progress, sink=recording.add if recording else None, tally=tally)
+    except BaseException as exc:  # noqa: BLE001 (each way of stopping is reported below, in the summary)
+        status, reason, code = _stopped(exc)
+    interrupts.finishing()
     progress.close()
+    result = tally.result()
     summary = {
         "kind": "monolithic",
         "scenario": sc.name,
@@ -92,16 +104,70 @@ def cmd_mono(args: argparse.Namespace) -> int:
         "peak_abs": result.peaks,
         "chip_search_misses": result.search_misses,
         "timeseries": "timeseries.npy",
+        "status": status,
+        "reason": reason,
     }
-    write_json(out / "summary.json", summary)
-    print(f"mono: {sc.n_steps} steps of {sc.micro_step:g} s in {result.wall_s:.2f} s wall "
-          f"({result.compute_s:.2f} s stepping) -> {out}/timeseries.npy")
     if recording is not None:
+        from cosim.runlog import FILENAME
+
         t0 = time.perf_counter()
-        recording.close(summary)
-        print(f"recorded {recording.log.written} messages in {time.perf_counter() - t0 + result.wall_s:.2f} s "
-              f"-> {out}/{FILENAME}")
-    return 0
+        try:
+            recording.close(summary, status="ok" if status == "ok" else "error", reason=reason)
+        except OSError as exc:
+            incomplete.append({"file": FILENAME, "why": f"{FILENAME}: cannot write ({exc.strerror}) after "
+                                                        f"{recording.log.written} messages: the recording is cut"})
+        else:
+            print(f"recorded {recording.log.written} messages in {time.perf_counter() - t0 + result.wall_s:.2f} s "
+                  f"-> {out}/{FILENAME}")
+    if status == "ok" and incomplete:
+        status, reason, code = "incomplete", "run complete, but " + "; ".join(i["why"] for i in incomplete), 1
+    summary.update(status=status, reason=reason, incomplete=incomplete)
+    return _finish(out, summary, code, f"mono: {sc.n_steps} steps of {sc.micro_step:g} s in {result.wall_s:.2f} s "
+                                       f"wall ({result.compute_s:.2f} s stepping) -> {out}/timeseries.npy")
+
+
+def _begin(out: Path, sc: Scenario, kind: str) -> None:
+    """The run directory's scenario files and ``running`` summary, or exit 1 with one line."""
+    from cosim.rundir import OutputError, begin
+
+    try:
+        begin(out, sc, kind)
+    except OutputError as exc:
+        raise RunFailedError(str(exc)) from None
+
+
+def _stopped(exc: BaseException) -> tuple[str, str, int]:
+    """(status, reason, exit code) of an in-process run that ``exc`` ended early."""
+    from cosim import interrupts
+    from cosim.algorithms import CouplingError
+    from cosim.rundir import storage_reason
+
+    interrupts.finishing()
+    if isinstance(exc, interrupts.Interrupted):
+        return "interrupted", exc.reason, exc.code
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted", "interrupted", 130
+    if isinstance(exc, CouplingError):
+        return "aborted", str(exc), 1
+    if isinstance(exc, OSError):
+        return "aborted", storage_reason(exc), 1
+    raise exc
+
+
+def _finish(out: Path, summary: dict[str, Any], code: int, done: str) -> int:
+    """Write the summary; the line saying how the run went (stdout if well, stderr if not)."""
+    from cosim import timeseries
+    from cosim.rundir import finish
+
+    summary["rows"] = timeseries.count(out / timeseries.FILENAME)
+    if not finish(out, summary) and code == 0:
+        code = 1
+    if code == 0:
+        print(done)
+    else:
+        print(f"error: {summary['reason']} ({summary['rows']} rows in {out}/timeseries.npy, status "
+              f"{summary['status']} in {out}/summary.json)", file=sys.stderr)
+    return code
 
 
 def cmd_forces(args: argparse.Namespace) -> int:
@@ -162,28 +228,32 @@ def cmd_run(args: argparse.Namespace) -> int:
                                                        ("extrapolation", args.extrapolation),
                                                        ("acceleration", args.acceleration)) if value is not None]
     sc = load(args.scenario, args.set + extra)
+    from cosim import interrupts
     from master_node import harness
 
     out = Path(args.out)
-    write_run_dir(out, sc)
+    _writable(out)
+    interrupts.install()
+    _begin(out, sc, "cosim-inprocess")
     progress = Progress("run", sc.n_macro, enabled=not args.quiet)
-    from cosim.algorithms import CouplingError
-
+    tally = harness.Tally()
+    status, reason, code = "ok", "run complete", 0
     try:
-        result = harness.run(sc, out, progress=progress)
-    except CouplingError as exc:
-        progress.close()
-        print(f"error: {exc} (steps computed so far are in {out}/timeseries.npy)", file=sys.stderr)
-        return 1
+        harness.run(sc, out, progress=progress, tally=tally)
+    except BaseException as exc:  # noqa: BLE001 (each way of stopping is reported below, in the summary)
+        status, reason, code = _stopped(exc)
     progress.close()
+    result = tally.result()
     c = sc["cosim"]
-    write_json(out / "summary.json", harness.summary(sc, result, "cosim-inprocess"))
-    print(f"run: {result.macro_steps} macro steps of {sc.macro_step:g} s ({c['scheme']}) in {result.wall_s:.2f} s "
-          f"wall, {result.mean_iterations:.2f} iterations per step -> {out}/timeseries.npy")
+    summary = harness.summary(sc, result, "cosim-inprocess")
+    summary.update(status=status, reason=reason)
+    code = _finish(out, summary, code, f"run: {result.macro_steps} macro steps of {sc.macro_step:g} s ({c['scheme']}) "
+                                       f"in {result.wall_s:.2f} s wall, {result.mean_iterations:.2f} iterations per step "
+                                       f"-> {out}/timeseries.npy")
     if result.not_converged:
         print(f"warning: {result.not_converged} macro steps did not converge within "
               f"cosim.max_iterations = {c['max_iterations']}", file=sys.stderr)
-    return 0
+    return code
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -254,12 +324,14 @@ def cmd_launch(args: argparse.Namespace) -> int:
     import subprocess
     import uuid
 
+    from cosim import interrupts
     from cosim.transport import check_run_id, free_port
 
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
     run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = Path(args.out)
+    _writable(out)
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     sets = [item for kv in args.set for item in ("--set", kv)]
@@ -273,37 +345,61 @@ def cmd_launch(args: argparse.Namespace) -> int:
     # the three use the low-latency transport (cosim.transport.config)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("COSIM_LOWLATENCY", "1")
+    # the children get SIGTERM when this process dies, kill -9 included: the master then writes
+    # its outputs and summary as for any interrupt, and nothing runs on unsupervised
+    tied = interrupts.parent_death_signal(signal.SIGTERM)
+    interrupts.install()
     print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
+    code: int | None = None
     try:
-        procs["master"] = subprocess.Popen(master_cmd, env=env)
+        procs["master"] = subprocess.Popen(master_cmd, env=env, preexec_fn=tied)  # noqa: PLW1509 (no threads here)
         wired = [endpoint]
         for role in ("robot", "workpiece"):
             own = f"tcp/127.0.0.1:{free_port()}"
             with open(logs / f"{role}.log", "wb") as log_file:
                 procs[role] = subprocess.Popen([sys.executable, "-m", f"{role}_node", "--run", run, "--listen", own,
                                                 *(x for ep in wired for x in ("--connect", ep))],
-                                               env=env, stdout=log_file, stderr=subprocess.STDOUT)
+                                               env=env, stdout=log_file, stderr=subprocess.STDOUT, preexec_fn=tied)
             wired.append(own)
         code = procs["master"].wait()
-    except KeyboardInterrupt:
-        print("launch: interrupted, stopping the run", file=sys.stderr)
-        if procs.get("master") and procs["master"].poll() is None:
-            procs["master"].send_signal(signal.SIGINT)
-        code = 130
+    except interrupts.Interrupted as exc:
+        interrupts.finishing()
+        print(f"launch: {exc.reason}, stopping the run (the master writes what was computed)", file=sys.stderr)
+        master = procs.get("master")
+        if master is not None and master.poll() is None:
+            master.send_signal(exc.signum)  # a terminal's Ctrl-C reached it already: a second one is only logged
+        code = exc.code
     finally:
-        deadline = time.monotonic() + 10.0
+        interrupts.finishing()
+        # the master first, with time to finish its outputs; the participants leave on its stop
         for name, proc in procs.items():
             try:
-                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                proc.wait(timeout=120.0 if name == "master" else 10.0)
             except subprocess.TimeoutExpired:
                 print(f"launch: {name} did not stop, killing it", file=sys.stderr)
                 proc.kill()
                 proc.wait(timeout=5)
+    if "master" in procs and procs["master"].returncode is not None:
+        code = procs["master"].returncode
+    if code is not None and code < 0:
+        print(f"launch: the master was killed by {signal.Signals(-code).name}; `cosim recover {out}` says what "
+              f"it left", file=sys.stderr)
+        code = 128 - code
     for role in ("robot", "workpiece"):
         rc = procs[role].returncode if role in procs else None
         if rc not in (0, None) and code == 0:
             code = 1
-    return code
+    return code if code is not None else 1
+
+
+def _writable(out: Path) -> None:
+    """An output directory that can be written, or the one-line error (exit 2)."""
+    from cosim.rundir import OutputError, check_writable
+
+    try:
+        check_writable(out, "--out")
+    except OutputError as exc:
+        raise UserError(str(exc)) from None
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -325,9 +421,18 @@ def cmd_record(args: argparse.Namespace) -> int:
         from cosim.observer import lower_priority
 
         lower_priority(args.nice)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: finish on EOF
+        for sig in (signal.SIGINT, signal.SIGTERM):  # they reach the whole group: finish on EOF, after the master
+            signal.signal(sig, signal.SIG_IGN)
         data = json.loads(Path(args.scenario_json).read_text()) if args.scenario_json else None
-        log = recording.record_stream(sys.stdin.buffer, recording.open_log(Path(args.out), run, scenario_file, data))
+        log = None
+        try:
+            log = recording.open_log(Path(args.out), run, scenario_file, data)
+            recording.record_stream(sys.stdin.buffer, log)
+        except OSError as exc:  # a full disk: the chunks written so far stay readable (cosim recover)
+            got = f" after {log.written} messages" if log is not None else ""
+            print(f"error: record: {exc.filename or args.out}: cannot write ({exc.strerror}){got}; the recording is "
+                  f"cut", file=sys.stderr, flush=True)
+            return 1
         print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}", flush=True)
         return 0
     stop = threading.Event()
@@ -385,10 +490,25 @@ def _recording(path: str) -> tuple[Path, str]:
 def cmd_recover(args: argparse.Namespace) -> int:
     from cosim import recording
 
+    if Path(args.mcap).is_dir():
+        return _recover_run_dir(Path(args.mcap))
     src, _run = _recording(args.mcap)
     dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
     n = recording.recover(src, dst)
     print(f"recovered {n} messages from {src} -> {dst}")
+    return 0
+
+
+def _recover_run_dir(run_dir: Path) -> int:
+    from cosim import salvage
+
+    try:
+        for line in salvage.salvage(run_dir):
+            print(f"recover: {line}")
+    except salvage.SalvageError as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        raise RunFailedError(f"recover: {exc.filename or run_dir}: cannot write ({exc.strerror})") from None
     return 0
 
 
@@ -498,7 +618,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     lower_priority(args.nice)  # an observer: under load the run's own processes get the cores first
     view = _open_view(args, run)
     if args.stdin:  # fed by the master that started this process (cosim.observer)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: finish on EOF
+        for sig in (signal.SIGINT, signal.SIGTERM):  # they reach the whole group: finish on EOF, after the master
+            signal.signal(sig, signal.SIG_IGN)
         for key, payload, _log_ns, _pub_ns in read_frames(sys.stdin.buffer):
             view.feed(key, payload)
     else:
@@ -545,19 +666,26 @@ PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "wor
 
 
 def _process_command(name: str, argv: Sequence[str]) -> int:
+    from cosim import interrupts
+
+    # SIGTERM too ends the process cleanly, and no interrupt gives a traceback (as python -m ...)
+    return interrupts.guard(lambda: _run_process(name, list(argv)), name)
+
+
+def _run_process(name: str, argv: list[str]) -> int:
     if name == "master":
         from master_node.process import main as master_main
 
-        return master_main(list(argv))
+        return master_main(argv)
     from cosim.node import main as node_main
 
     if name == "robot":
         from robot_node.participant import RobotParticipant
 
-        return node_main(list(argv), "robot", RobotParticipant, RobotParticipant.from_scenario)
+        return node_main(argv, "robot", RobotParticipant, RobotParticipant.from_scenario)
     from workpiece_node.participant import WorkpieceParticipant
 
-    return node_main(list(argv), "workpiece", WorkpieceParticipant, WorkpieceParticipant.from_scenario)
+    return node_main(argv, "workpiece", WorkpieceParticipant, WorkpieceParticipant.from_scenario)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -620,8 +748,9 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--nice", type=int, default=0, help="niceness added to this process")
     rec.set_defaults(func=cmd_record)
 
-    rv = sub.add_parser("recover", help="rewrite a truncated MCAP file (a killed run) as a valid, indexed one")
-    rv.add_argument("mcap")
+    rv = sub.add_parser("recover", help="rewrite a truncated MCAP file (a killed run) as a valid, indexed one; or "
+                                        "make a killed run's directory readable and say so in its summary.json")
+    rv.add_argument("mcap", help="FILE.mcap, or a RUN_DIR")
     rv.add_argument("--out", help="output file (default NAME.recovered.mcap)")
     rv.set_defaults(func=cmd_recover)
     ex = sub.add_parser("export", help="one CSV/Parquet table per channel of an MCAP recording")
@@ -682,10 +811,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _process_command(argv[0], argv[1:])
     try:
         args = build_parser().parse_args(argv)
-        return int(args.func(args))
+        code = int(args.func(args))
+        from cosim import interrupts
+
+        interrupts.done()
+        return code
     except (UserError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except RunFailedError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except ValueError as exc:  # a bad Zenoh setting in the environment (COSIM_LEASE_S, COSIM_TLS_*, ...)
         from cosim.transport import ConfigError
 

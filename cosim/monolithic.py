@@ -15,11 +15,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from cosim import interrupts
 from cosim.jit import njit
 from cosim.newmark import BETA, GAMMA, correct, effective_mass, predict
 from cosim.scenario import Scenario
@@ -127,6 +128,22 @@ class MonoResult:
     search_misses: int
 
 
+@dataclass
+class MonoTally:
+    """What the run has written so far: its result whenever and however it ends."""
+
+    rows: int = 0
+    start: float = 0.0
+    compute_s: float = 0.0
+    misses: int = 0
+    peaks: np.ndarray = field(default_factory=lambda: np.zeros(NCOLS))
+
+    def result(self) -> MonoResult:
+        wall = time.perf_counter() - self.start if self.start else 0.0
+        peak = {name: float(self.peaks[i]) for i, name in enumerate(NAMES) if name != "t_s"}
+        return MonoResult(self.rows, wall, self.compute_s, peak, self.misses)
+
+
 class Monolithic:
     """The reference run of one scenario, advanced in blocks so that output streams to disk."""
 
@@ -158,40 +175,41 @@ class Monolithic:
 
 def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
         progress: Callable[[int, int], None] | None = None,
-        sink: Callable[[np.ndarray], None] | None = None) -> MonoResult:
+        sink: Callable[[np.ndarray], None] | None = None, tally: MonoTally | None = None) -> MonoResult:
     """Run the whole scenario, streaming ``timeseries.npy`` into ``out_dir`` (and every block of
-    rows, in order, to ``sink``: the MCAP recording)."""
+    rows, in order, to ``sink``: the MCAP recording). A block is computed and written as one (a
+    signal meanwhile is raised after it); whatever stops the run, ``tally`` holds what is on disk."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    tally = tally if tally is not None else MonoTally()
     mono = Monolithic(sc)
     total = sc.n_steps
     buf = np.zeros((chunk, NCOLS))
-    peaks = np.zeros(NCOLS)
-    start = time.perf_counter()
-    with TimeSeriesWriter(out_dir / "timeseries.npy", total + 1) as writer:
-        first = mono.initial_row()
-        writer.write(first)
+    tally.start = time.perf_counter()
+
+    def put(block: np.ndarray) -> None:
+        writer.write(block)
+        tally.rows += len(block)
         if sink is not None:
-            sink(first)
-        np.maximum(peaks, np.abs(first[0]), out=peaks)
+            sink(block)
+        np.maximum(tally.peaks, np.abs(block).max(axis=0), out=tally.peaks)
+
+    with TimeSeriesWriter(out_dir / "timeseries.npy", total + 1) as writer:
+        with interrupts.deferred():
+            put(mono.initial_row())
         done = 0
-        compute = 0.0
         while done < total:
             n = min(chunk, total - done)
-            t0 = time.perf_counter()
-            mono.advance(n, buf)
-            compute += time.perf_counter() - t0
-            block = buf[:n]
-            writer.write(block)
-            if sink is not None:
-                sink(block)
-            np.maximum(peaks, np.abs(block).max(axis=0), out=peaks)
+            with interrupts.deferred():
+                t0 = time.perf_counter()
+                mono.advance(n, buf)
+                tally.compute_s += time.perf_counter() - t0
+                tally.misses = int(mono.misses[0])
+                put(buf[:n])
             done += n
             if progress is not None:
                 progress(done, total)
-    wall = time.perf_counter() - start
-    peak = {name: float(peaks[i]) for i, name in enumerate(NAMES) if name != "t_s"}
-    return MonoResult(total + 1, wall, compute, peak, int(mono.misses[0]))
+    return tally.result()
 
 
 __all__ = ["Monolithic", "run", "MonoResult", "record_row", "DTYPE", "BETA", "GAMMA"]

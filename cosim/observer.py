@@ -30,8 +30,10 @@ log = logging.getLogger("cosim.observer")
 class Feed:
     """One observer process and the tap that feeds it (``bus.taps.append(feed.tap)``)."""
 
-    def __init__(self, name: str, args: list[str], period_s: float = 0.02) -> None:
+    def __init__(self, name: str, args: list[str], period_s: float = 0.02, output: str | None = None) -> None:
+        """``output``: the file the observer writes, named in the summary if it ends cut short."""
         self.name = name
+        self.output = output
         self.proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", *args], stdin=subprocess.PIPE,
                                      stdout=subprocess.DEVNULL)
         self._pending: list[tuple[str, bytes, int, int]] = []
@@ -64,7 +66,9 @@ class Feed:
             self.sent += len(batch)
         except (BrokenPipeError, OSError):
             self.broken = True
-            log.error("the %s process is gone (exit code %s): it gets no more messages", self.name, self.proc.poll())
+            code = self.proc.poll()
+            log.error("the %s process stopped reading (%s): it gets no more messages", self.name,
+                      "still running" if code is None else f"exit code {code}")
 
     def _run(self) -> None:
         while not self._stop.wait(self.period_s):

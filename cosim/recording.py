@@ -107,9 +107,11 @@ class McapLog:
         if self.closed:
             return
         self.closed = True
-        self.drain()
-        self.writer.finish()
-        self._fh.close()
+        try:
+            self.drain()
+            self.writer.finish()
+        finally:  # a full disk: the handle is closed all the same (no second failure at exit)
+            self._fh.close()
 
 
 def open_log(path: Path, run: str, scenario_file: Path | None, scenario: dict[str, Any] | None) -> McapLog:

@@ -13,6 +13,9 @@ Degrees of freedom keep the paper's numbering:
 
 from __future__ import annotations
 
+import io
+import os
+import struct
 from pathlib import Path
 from types import TracebackType
 
@@ -52,17 +55,38 @@ FILENAME = "timeseries.npy"
 
 
 class TimeSeriesWriter:
-    """Streams rows of a known total count into a ``.npy`` file with the structured ``dtype``."""
+    """Streams rows of a known total count into a ``.npy`` file with the structured ``dtype``.
+
+    The file is readable at every moment, whatever stops the process (kill -9 included): each
+    ``write`` puts its rows on the kernel's page cache first, then rewrites the header's row count
+    in place (the header is sized for the total up front). A write that fails half-way (a full
+    disk) is not counted and is overwritten by the next; ``close`` cuts the file to the rows
+    counted. Errors are :class:`OSError` naming the file.
+    """
 
     def __init__(self, path: str | Path, rows: int, dtype: np.dtype = DTYPE) -> None:
         self.path = Path(path)
         self.rows = rows
         self.dtype = dtype
         self.written = 0
-        self._fh = open(self.path, "wb")  # noqa: SIM115 (the writer owns the handle until close)
-        np.lib.format.write_array_header_2_0(
-            self._fh, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": (rows,)}
-        )
+        self._size = len(header(dtype, rows))
+        self._fd: int | None = None
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            self._pwrite(header(dtype, 0, self._size), 0)
+        except OSError:
+            self.close()
+            raise
+
+    def _pwrite(self, data: bytes | memoryview, offset: int) -> None:
+        assert self._fd is not None
+        view = memoryview(data).cast("B")
+        try:
+            while view:
+                n = os.pwrite(self._fd, view, offset)
+                view, offset = view[n:], offset + n
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror, str(self.path)) from None
 
     def write(self, block: np.ndarray) -> None:
         """``block``: float64 (n, ncols) or structured (n,) rows, in order."""
@@ -70,26 +94,64 @@ class TimeSeriesWriter:
             block = np.ascontiguousarray(block, dtype=np.float64).view(self.dtype).reshape(-1)
         if self.written + len(block) > self.rows:
             raise ValueError(f"{self.path}: more rows than the {self.rows} announced")
-        self._fh.write(block.tobytes())
+        if not len(block):
+            return
+        self._pwrite(np.ascontiguousarray(block).data, self._size + self.written * self.dtype.itemsize)
         self.written += len(block)
+        self._pwrite(header(self.dtype, self.written, self._size), 0)
+
+    def truncate(self, rows: int) -> None:
+        """Keep the first ``rows`` rows only (another output of the run holds no more)."""
+        if rows < self.written:
+            self.written = rows
+            self._pwrite(header(self.dtype, rows, self._size), 0)
 
     def close(self) -> None:
-        if self._fh.closed:
+        if self._fd is None:
             return
-        if self.written != self.rows:
-            # A run cut short keeps what it computed: rewrite the header with the rows we have.
-            self._fh.seek(0)
-            np.lib.format.write_array_header_2_0(
-                self._fh,
-                {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False, "shape": (self.written,)},
-            )
-        self._fh.close()
+        fd, self._fd = self._fd, None
+        try:
+            os.ftruncate(fd, self._size + self.written * self.dtype.itemsize)
+        finally:
+            os.close(fd)
 
     def __enter__(self) -> TimeSeriesWriter:
         return self
 
     def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
         self.close()
+
+
+def header(dtype: np.dtype, rows: int, size: int = 0) -> bytes:
+    """The ``.npy`` (version 2.0) header of ``rows`` rows of ``dtype``, padded with spaces to
+    ``size`` bytes (a header for fewer rows fits in the space of one for more)."""
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_2_0(
+        buf, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": (rows,)})
+    data = buf.getvalue()
+    pad = size - len(data)
+    if pad <= 0:
+        return data
+    text = data[12:-1] + b" " * pad + b"\n"
+    return data[:8] + struct.pack("<I", len(text)) + text
+
+
+def read_header(path: str | Path) -> tuple[np.dtype, int, int]:
+    """(dtype, rows announced, header size in bytes) of a one-dimensional ``.npy`` file."""
+    fmt = np.lib.format
+    with open(path, "rb") as fh:
+        version = fmt.read_magic(fh)
+        read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, _, dtype = read(fh)
+        return dtype, int(shape[0]) if shape else 0, fh.tell()
+
+
+def count(path: str | Path) -> int:
+    """The rows a ``.npy`` file's header announces (0 if there is no readable file)."""
+    try:
+        return read_header(path)[1]
+    except (OSError, ValueError):
+        return 0
 
 
 def read(run_dir: str | Path) -> np.ndarray:

@@ -2,7 +2,14 @@
 
 import sys
 
-from master_node.process import main
+from cosim import interrupts
+
+
+def _main() -> int:
+    from master_node.process import main  # after the signal handlers: Ctrl-C while importing is one line too
+
+    return main(sys.argv[1:])
+
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(interrupts.guard(_main, "master"))

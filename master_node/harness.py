@@ -19,10 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import __version__, algorithms
+from cosim import __version__, algorithms, interrupts
 from cosim.participant import Participant
 from cosim.scenario import Scenario
 from cosim.timeseries import INDEX, NAMES, TimeSeriesWriter
+
+FLUSH_S = 1.0  # at most this long between two writes of rows: what a kill -9 can lose
 
 # Which class implements each role; a scenario-level choice later (swap the robot model).
 PARTICIPANTS = {
@@ -48,6 +50,24 @@ class RunResult:
     max_iterations: int
     not_converged: int
     energy_residual_J: float
+
+
+@dataclass
+class Tally:
+    """What a run has computed and written so far: its result whenever and however it ends
+    (``macro_steps`` counts the steps on disk)."""
+
+    macro_steps: int = 0
+    start: float = 0.0
+    sum_iterations: int = 0
+    max_iterations: int = 0
+    not_converged: int = 0
+    energy: float = 0.0
+
+    def result(self) -> RunResult:
+        wall = time.perf_counter() - self.start if self.start else 0.0
+        return RunResult(self.macro_steps, wall, self.sum_iterations / max(self.macro_steps, 1), self.max_iterations,
+                         self.not_converged, self.energy)
 
 
 def summary(sc: Scenario, result: RunResult, kind: str) -> dict:
@@ -87,11 +107,17 @@ def iteration_dtype(master: algorithms.Master) -> np.dtype:
 def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] | None = None,
         participants: tuple[Participant, Participant] | None = None, chunk: int = 4096,
         started: Callable[[algorithms.Master], None] | None = None,
-        after_step: Callable[[int], None] | None = None) -> RunResult:
+        after_step: Callable[[int], None] | None = None, tally: Tally | None = None,
+        flush_s: float = FLUSH_S) -> RunResult:
     """``started(master)`` once every participant has its outputs at t = 0; ``after_step(n)``
-    after each accepted macro step, ``n`` of them done (the distributed master grants from it)."""
+    after each accepted macro step, ``n`` of them done (the distributed master grants from it).
+
+    Rows go to disk every ``chunk`` steps or ``flush_s`` seconds, whichever comes first, and
+    whatever stops the run (an exception, a signal, a full disk) the steps computed before it
+    are written first (as far as the disk takes them); ``tally`` then holds what is on disk."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    tally = tally if tally is not None else Tally()
     robot, workpiece = participants or (load_participant("robot", sc), load_participant("workpiece", sc))
     master = algorithms.make(robot, workpiece, algorithms.CouplingConfig.from_scenario(sc))
     master.initialize()
@@ -104,9 +130,8 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
     rows = np.zeros((chunk, len(NAMES)))
     its = np.zeros((chunk, len(it_dtype.names or ())))
     n_res = its.shape[1] - 5
-    sum_it = 0
-    max_it = 0
-    energy = 0.0
+    pending = Tally()  # the steps in the buffer, added to ``tally`` once on disk
+    broken: list[bool] = []  # a write failed: the files end there
 
     observers = [(p, obs[p.name], cols[p.name]) for p in (robot, workpiece)]
 
@@ -117,44 +142,70 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
             p.observe(values)
             row[idx] = values
 
-    start = time.perf_counter()
+    tally.start = time.perf_counter()
     with TimeSeriesWriter(out / "timeseries.npy", total + 1) as ts, \
             TimeSeriesWriter(out / "iterations.npy", total, it_dtype) as itw, warnings.catch_warnings():
         warnings.simplefilter("ignore", algorithms.ConvergenceWarning)  # counted and reported instead
-        fill(0, 0.0)
-        ts.write(rows[:1])
-        done = 0
-        while done < total:
-            n = min(chunk, total - done)
-            for i in range(n):
+
+        def flush(n: int) -> None:
+            with interrupts.deferred():  # a signal during the write is raised after it
                 try:
-                    stats = master.advance()
-                except algorithms.CouplingError:
-                    # keep every step computed so far on disk, then let the caller report it
-                    ts.write(rows[:i])
-                    itw.write(its[:i])
+                    ts.write(rows[:n])
+                    itw.write(its[:n])
+                except OSError:
+                    broken.append(True)
+                    steps = min(ts.written - 1, itw.written)  # the steps both files hold
+                    ts.truncate(steps + 1)
+                    itw.truncate(steps)
+                    tally.macro_steps = max(steps, 0)
                     raise
+                tally.macro_steps += n
+                tally.sum_iterations += pending.sum_iterations
+                tally.max_iterations = max(tally.max_iterations, pending.max_iterations)
+                tally.not_converged += pending.not_converged
+                tally.energy += pending.energy
+                pending.sum_iterations = pending.max_iterations = pending.not_converged = 0
+                pending.energy = 0.0
+
+        fill(0, 0.0)
+        with interrupts.deferred():
+            ts.write(rows[:1])
+        n = 0  # complete rows in the buffer
+        last = time.perf_counter()
+        try:
+            for done in range(1, total + 1):
+                stats = master.advance()
                 t = master.step * robot.micro_step
-                fill(i, t)
+                fill(n, t)
                 w_r = robot.interface_work()
                 w_w = workpiece.interface_work()
-                energy += w_r - w_w
-                its[i, 0] = t
-                its[i, 1] = stats.iterations
-                its[i, 2] = stats.converged
-                its[i, 3:3 + n_res] = stats.residual
-                its[i, -2] = w_r
-                its[i, -1] = w_w
-                sum_it += stats.iterations
-                max_it = max(max_it, stats.iterations)
+                its[n, 0] = t
+                its[n, 1] = stats.iterations
+                its[n, 2] = stats.converged
+                its[n, 3:3 + n_res] = stats.residual
+                its[n, -2] = w_r
+                its[n, -1] = w_w
+                pending.energy += w_r - w_w
+                pending.sum_iterations += stats.iterations
+                pending.max_iterations = max(pending.max_iterations, stats.iterations)
+                pending.not_converged += not stats.converged
+                n += 1
+                if n == chunk or (n % 64 == 0 and time.perf_counter() - last > flush_s):
+                    flush(n)
+                    n = 0
+                    last = time.perf_counter()
+                    if progress is not None:
+                        progress(done, total)
                 if after_step is not None:
-                    after_step(done + i + 1)
-            ts.write(rows[:n])
-            itw.write(its[:n])
-            done += n
-            if progress is not None:
-                progress(done, total)
-    wall = time.perf_counter() - start
+                    after_step(done)
+        except BaseException:
+            # a step half taken is not in the buffer (n counts complete rows): keep the rest
+            if n and not broken:
+                flush(n)
+            raise
+        flush(n)
+        if progress is not None:
+            progress(total, total)
     for p in (robot, workpiece):
         p.close()
-    return RunResult(total, wall, sum_it / max(total, 1), max_it, master.not_converged, energy)
+    return tally.result()

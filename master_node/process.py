@@ -27,15 +27,15 @@ import queue
 import shlex
 import signal
 import sys
-import threading
 import time
 import uuid
 from pathlib import Path
 
-from cosim import codec
+from cosim import codec, interrupts, timeseries
 from cosim.algorithms import CouplingError
+from cosim.observer import Feed
 from cosim.progress import Progress
-from cosim.rundir import write_json, write_run_dir
+from cosim.rundir import OutputError, begin, check_writable, check_writable_file, finish, storage_reason
 from cosim.scenario import ScenarioError, load
 from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, process_config
 from master_node import harness
@@ -167,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference", help="with --rerun: a cosim mono run directory for the eq. 1 error plots")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    interrupts.install()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s master: %(message)s", stream=sys.stderr)
     if args.scenario is None or args.out is None:
         print(f"error: {'a scenario file (argument or COSIM_SCENARIO)' if args.scenario is None else '--out (or COSIM_OUT)'}"
@@ -182,21 +183,32 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    out = Path(args.out)
+    try:
+        check_writable(out, "--out")
+        if args.record:
+            check_writable_file(Path(args.record), "--record")
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         bus = Bus(args.run, process_config(args.mode, args.listen, args.connect, hub=True))
     except (ValueError, TransportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out)
-    write_run_dir(out, sc)
+    try:
+        begin(out, sc, "cosim-distributed", run=args.run)
+    except OutputError as exc:
+        bus.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     # Observers run in their own niced processes, fed from this bus's tap (cosim.observer): the
     # master sees every message of the protocol in the order it acted on them.
-    from cosim.observer import Feed
-
     observers: list[Feed] = []
     if args.record:
         observers.append(Feed("recorder", ["record", "--stdin", "--run", bus.run, "--out", args.record, "--scenario",
-                                           args.scenario, "--scenario-json", str(out / "scenario.json"), "--nice", "10"]))
+                                           args.scenario, "--scenario-json", str(out / "scenario.json"), "--nice", "10"],
+                              output=args.record))
     if args.rerun:
         from cosim.liveview import SINKS
 
@@ -215,21 +227,11 @@ def main(argv: list[str] | None = None) -> int:
         bus.taps.append(feed.tap)
     proxies: dict[str, Checked] = {}
     inbox = Inbox(bus, log)
-    status, reason, code = "error", "", 1
-    result = None
+    status, reason, code = "aborted", "", 1
+    tally = harness.Tally()
     start = time.perf_counter()
-    finishing = [False]
     router: str | None = None
     network_gone = False
-
-    def on_sigterm(signum: int, frame: object) -> None:
-        # docker compose stops every container once one exits (--exit-code-from): during the run
-        # that is an interrupt; after it, the outputs are being written and get finished first
-        if not finishing[0]:
-            raise KeyboardInterrupt
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, on_sigterm)
     try:
         bus.token("master", uuid.uuid4().hex[:12])
         announced = collect(bus, args.init_timeout)
@@ -246,42 +248,65 @@ def main(argv: list[str] | None = None) -> int:
         bus.watch_liveliness(bus.key("*", "alive/*"), on_liveliness)
         progress = Progress("master", sc.n_macro, enabled=not args.quiet)
         granter = Granter(bus, proxies, sc.n_macro, args.step_timeout)
-        result = harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]),
-                             started=granter.started, after_step=granter.after_step)
-        finishing[0] = True
+        harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]),
+                    started=granter.started, after_step=granter.after_step, tally=tally)
+        interrupts.finishing()
         progress.close()
         status, reason, code = "ok", "run complete", 0
     except HandshakeError as exc:
-        finishing[0] = True
+        interrupts.finishing()
         reason, code = str(exc), 2
     except (ParticipantLostError, CouplingError) as exc:
-        finishing[0] = True
+        interrupts.finishing()
         report = lost_report(bus, proxies, router) if isinstance(exc, ParticipantLostError) else ""
         network_gone = "no Zenoh router" in report or "does not answer" in report  # nobody can say bye
         reason, code = str(exc) + report, 1
         log.error("aborting run %s: %s", args.run, reason)
-    except KeyboardInterrupt:
-        finishing[0] = True
-        reason, code = "interrupted", 130
+    except interrupts.Interrupted as exc:
+        interrupts.finishing()
+        status, reason, code = "interrupted", exc.reason, exc.code
+        log.warning("run %s %s at macro step %d; writing the outputs", args.run, reason, tally.macro_steps)
+    except KeyboardInterrupt:  # the default SIGINT handler (this main in a thread other than the main one)
+        status, reason, code = "interrupted", "interrupted", 130
+    except OSError as exc:  # an output that cannot be written (a full disk): what fit is kept
+        interrupts.finishing()
+        reason, code = storage_reason(exc), 1
+        log.error("aborting run %s: %s", args.run, reason)
     finally:
-        finishing[0] = True
+        interrupts.finishing()
         try:
-            bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
+            bus.publish("master", Stop(run=bus.run, status="ok" if status == "ok" else "error", reason=reason))
             deadline = time.monotonic() + (2.0 if code == 0 else 0.0 if network_gone else 0.5)
             stats = inbox.collect_byes(deadline)
         finally:
             bus.close(timeout_s=2.0 if code == 0 else 0.5)
-            for feed in observers:
-                feed.close()
+            incomplete = [gap for feed in observers if (gap := observer_gap(feed, feed.close())) is not None]
     wall = time.perf_counter() - start
-    summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
-    summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3), rejected=inbox.rejected,
-                   master_cpu_s=round(time.process_time(), 3),
+    if status == "ok" and incomplete:
+        status, reason, code = "incomplete", "run complete, but " + "; ".join(i["why"] for i in incomplete), 1
+    result = tally.result()
+    summary = harness.summary(sc, result, "cosim-distributed")
+    summary.update(rows=timeseries.count(out / timeseries.FILENAME), run=args.run, status=status, reason=reason,
+                   total_wall_s=round(wall, 3), rejected=inbox.rejected,
+                   master_cpu_s=round(time.process_time(), 3), incomplete=incomplete,
                    participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
                                  for n, p in proxies.items()})
-    write_json(out / "summary.json", summary)
+    if not finish(out, summary) and code == 0:
+        code = 1
     if code == 0:
-        log.info("run %s complete: %d macro steps in %.2f s", args.run, result.macro_steps if result else 0, wall)
+        log.info("run %s complete: %d macro steps in %.2f s", args.run, result.macro_steps, wall)
     else:
         print(f"error: {reason}", file=sys.stderr)
     return code
+
+
+def observer_gap(feed: Feed, code: int | None) -> dict[str, str] | None:
+    """What is missing from an observer's output (a recording cut short), or None."""
+    if code == 0 and not feed.broken:
+        return None
+    how = f"exited with {code}" if code is not None and code >= 0 else \
+        f"was killed by {signal.Signals(-code).name}" if code is not None else "did not finish"
+    what = feed.output or feed.name
+    return {"file": what, "why": f"the {feed.name} {how} after {feed.sent} messages were sent to it: {what} is "
+                                 f"missing or cut" + (" (cosim recover can rewrite what it holds)" if
+                                                      what.endswith(".mcap") else "")}

@@ -408,7 +408,7 @@ def test_router_loss_drill(fault: str, hosts: Hosts, warm: None, tmp_path: Path)
     # killed: its links close at once (and the master may notice before zenoh has dropped the router)
     assert "no Zenoh router or peer is connected" in error or "does not answer" in error, error
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "error" and "lost robot, workpiece" in summary["reason"]
+    assert summary["status"] == "aborted" and "lost robot, workpiece" in summary["reason"]
     # the recording up to the loss: a valid, finished MCAP file, every record in it readable
     assert recording.check_recording(mcap) == run
     from mcap.reader import make_reader

@@ -171,7 +171,7 @@ def test_a_lost_participant_aborts_the_run_within_2_s(fault: str, procs: Procs, 
     ts = np.load(out / "timeseries.npy")
     assert len(ts) > 4096 and np.all(np.diff(ts["t_s"]) > 0)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "error" and name in summary["reason"]
+    assert summary["status"] == "aborted" and name in summary["reason"]
 
 
 def test_a_second_participant_with_the_same_name_is_refused(procs: Procs, tmp_path: Path) -> None:
@@ -279,7 +279,7 @@ def test_ctrl_c_on_launch_stops_all_three_processes(tmp_path: Path) -> None:
         assert launch.wait(timeout=20) != 0
         gone, alive = psutil.wait_procs(children, timeout=15)
         assert not alive, [p.cmdline() for p in alive]
-        assert json.loads((out / "summary.json").read_text())["status"] == "error"
+        assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
     finally:
         if launch.poll() is None:
             os.killpg(launch.pid, signal.SIGKILL)
@@ -332,7 +332,7 @@ def test_a_forged_output_cannot_change_a_result_unnoticed(procs: Procs, tmp_path
     rogue.wait(timeout=20)
     assert codes["master"] == 1, procs.log("master-forge")[-1500:]
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["status"] == "error"
+    assert summary["status"] == "aborted"
     assert "workpiece stepped step" in summary["reason"] and "differ" in summary["reason"], summary["reason"]
     # what was written agrees with the in-process run, row for row
     ts = np.load(out / "timeseries.npy")

@@ -2,8 +2,15 @@
 
 import sys
 
-from cosim.node import main
-from workpiece_node.participant import WorkpieceParticipant
+from cosim import interrupts
+
+
+def _main() -> int:
+    from cosim.node import main  # after the signal handlers: Ctrl-C while importing is one line too
+    from workpiece_node.participant import WorkpieceParticipant
+
+    return main(sys.argv[1:], "workpiece", WorkpieceParticipant, WorkpieceParticipant.from_scenario)
+
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:], "workpiece", WorkpieceParticipant, WorkpieceParticipant.from_scenario))
+    sys.exit(interrupts.guard(_main, "workpiece"))
