@@ -40,28 +40,32 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
 
 
-def check_writable(path: Path, what: str) -> None:
-    """Create directory ``path`` if needed and write (and remove) a file in it, so that a
-    read-only or foreign place is refused before the run starts."""
+def _unwritable(path: Path) -> str | None:
+    """Why no file can be written in directory ``path`` (created if needed), or None."""
     if path.exists() and not path.is_dir():
-        raise OutputError(f"{what} {path}: exists and is not a directory")
+        return f"{path} exists and is not a directory"
     probe = path / f".cosim-probe-{os.getpid()}"
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe.write_bytes(b"\0" * 4096)
         probe.unlink()
     except OSError as exc:
-        raise OutputError(f"{what} {path}: cannot write there ({exc.strerror})") from None
+        return f"cannot write there ({exc.strerror})"
+    return None
+
+
+def check_writable(path: Path, what: str) -> None:
+    """Create directory ``path`` if needed and write (and remove) a file in it, so that a
+    read-only, full or foreign place is refused before the run starts."""
+    if (why := _unwritable(path)) is not None:
+        raise OutputError(f"{what} {path}: {why}")
 
 
 def check_writable_file(path: Path, what: str) -> None:
     """``path`` can be created (or replaced) as a file."""
-    if path.is_dir():
-        raise OutputError(f"{what} {path}: is a directory, expected a file name")
-    try:
-        check_writable(path.parent, what)
-    except OutputError as exc:
-        raise OutputError(str(exc).replace(f"{what} {path.parent}:", f"{what} {path}:", 1)) from None
+    why = f"{path} is a directory, expected a file name" if path.is_dir() else _unwritable(path.parent)
+    if why is not None:
+        raise OutputError(f"{what} {path}: {why}")
 
 
 def write_run_dir(out: Path, sc: Scenario) -> None:

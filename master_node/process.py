@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
             stats = inbox.collect_byes(deadline)
         finally:
             bus.close(timeout_s=2.0 if code == 0 else 0.5)
-            incomplete = [gap for feed in observers if (gap := observer_gap(feed, feed.close())) is not None]
+            incomplete = [gap for feed in observers if (gap := observer_gap(feed, feed.close(), out)) is not None]
     wall = time.perf_counter() - start
     if status == "ok" and incomplete:
         status, reason, code = "incomplete", "run complete, but " + "; ".join(i["why"] for i in incomplete), 1
@@ -300,13 +300,16 @@ def main(argv: list[str] | None = None) -> int:
     return code
 
 
-def observer_gap(feed: Feed, code: int | None) -> dict[str, str] | None:
-    """What is missing from an observer's output (a recording cut short), or None."""
+def observer_gap(feed: Feed, code: int | None, out: Path) -> dict[str, str] | None:
+    """What is missing from an observer's output (a recording cut short), or None; the file is
+    named relative to the run directory ``out`` if it is in it."""
     if code == 0 and not feed.broken:
         return None
     how = f"exited with {code}" if code is not None and code >= 0 else \
         f"was killed by {signal.Signals(-code).name}" if code is not None else "did not finish"
     what = feed.output or feed.name
+    if feed.output and Path(feed.output).resolve().parent == out.resolve():
+        what = Path(feed.output).name
     return {"file": what, "why": f"the {feed.name} {how} after {feed.sent} messages were sent to it: {what} is "
                                  f"missing or cut" + (" (cosim recover can rewrite what it holds)" if
                                                       what.endswith(".mcap") else "")}
