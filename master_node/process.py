@@ -232,6 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     router: str | None = None
     network_gone = False
+    progress: Progress | None = None
     try:
         bus.token("master", uuid.uuid4().hex[:12])
         announced = collect(bus, args.init_timeout)
@@ -251,7 +252,6 @@ def main(argv: list[str] | None = None) -> int:
         harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]),
                     started=granter.started, after_step=granter.after_step, tally=tally)
         interrupts.finishing()
-        progress.close()
         status, reason, code = "ok", "run complete", 0
     except HandshakeError as exc:
         interrupts.finishing()
@@ -274,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
         log.error("aborting run %s: %s", args.run, reason)
     finally:
         interrupts.finishing()
+        if progress is not None:
+            progress.close()  # a bar half drawn on a terminal ends its line before anything else is said
         try:
             bus.publish("master", Stop(run=bus.run, status="ok" if status == "ok" else "error", reason=reason))
             deadline = time.monotonic() + (2.0 if code == 0 else 0.0 if network_gone else 0.5)
