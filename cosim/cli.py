@@ -435,6 +435,12 @@ def cmd_record(args: argparse.Namespace) -> int:
             return 1
         print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}", flush=True)
         return 0
+    from cosim.rundir import OutputError, check_writable_file
+
+    try:
+        check_writable_file(Path(args.out), "--out")
+    except OutputError as exc:
+        raise UserError(str(exc)) from None
     stop = threading.Event()
     ready = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -445,8 +451,12 @@ def cmd_record(args: argparse.Namespace) -> int:
             print(f"recording run {run} to {args.out}", flush=True)
 
     threading.Thread(target=announce_ready, daemon=True).start()
-    log = recording.record(run, Path(args.out), process_config("peer", args.listen, args.connect), scenario_file,
-                           ready=ready, stop=stop)
+    try:
+        log = recording.record(run, Path(args.out), process_config("peer", args.listen, args.connect), scenario_file,
+                               ready=ready, stop=stop)
+    except OSError as exc:  # a full disk: the chunks written so far stay readable (cosim recover)
+        raise RunFailedError(f"record: {exc.filename or args.out}: cannot write ({exc.strerror}); the recording is "
+                             f"cut") from None
     print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}", flush=True)
     return 0
 

@@ -15,7 +15,9 @@ Protocol, master side (docs/protocol.md):
    names after the step deadline, aborts the run at once, naming it and the step;
 5. ``stop`` (ok or error), collect the participants' ``bye`` statistics, write ``summary.json``.
 
-Exit codes: 0 run complete, 1 run aborted (participant lost, divergence), 2 bad input.
+Exit codes: 0 run complete, 1 run aborted (participant lost, divergence, a full disk) or an output
+cut short (the recording), 2 bad input (an output place that cannot be written too), 128 + the
+signal's number when stopped by SIGINT or SIGTERM (``cosim.interrupts``, ``cosim.rundir``).
 """
 
 from __future__ import annotations
@@ -222,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
             bus.close()
             return 2
         observers.append(Feed("view", ["view", "--stdin", "--run", bus.run, "--rerun", *args.rerun]
-                              + (["--reference", args.reference] if args.reference else [])))
+                              + (["--reference", args.reference] if args.reference else []),
+                              output=args.rerun[1] if args.rerun[0] == "save" and len(args.rerun) > 1 else None))
     for feed in observers:
         bus.taps.append(feed.tap)
     proxies: dict[str, Checked] = {}
@@ -305,13 +308,11 @@ def main(argv: list[str] | None = None) -> int:
 def observer_gap(feed: Feed, code: int | None, out: Path) -> dict[str, str] | None:
     """What is missing from an observer's output (a recording cut short), or None; the file is
     named relative to the run directory ``out`` if it is in it."""
-    if code == 0 and not feed.broken:
+    if feed.output is None or (code == 0 and not feed.broken):  # a live view writes no output of the run
         return None
     how = f"exited with {code}" if code is not None and code >= 0 else \
         f"was killed by {signal.Signals(-code).name}" if code is not None else "did not finish"
-    what = feed.output or feed.name
-    if feed.output and Path(feed.output).resolve().parent == out.resolve():
-        what = Path(feed.output).name
+    what = Path(feed.output).name if Path(feed.output).resolve().parent == out.resolve() else feed.output
     return {"file": what, "why": f"the {feed.name} {how} after {feed.sent} messages were sent to it: {what} is "
                                  f"missing or cut" + (" (cosim recover can rewrite what it holds)" if
                                                       what.endswith(".mcap") else "")}
