@@ -98,6 +98,8 @@ def _killed_summary(run_dir: Path, old: dict[str, Any], steps: int, rows: int) -
         summary.pop("wall_time_s", None)  # unknown: the process left no word
     elif sc is not None:
         summary.update(scenario=sc.name, micro_step_s=sc.micro_step, duration_s=sc.duration, timeseries=timeseries.FILENAME)
+    if sc is not None:
+        summary.setdefault("steps_expected", sc.n_steps if kind == "monolithic" else sc.n_macro)
     pid = old.get("pid")
     summary.update(kind=kind, status="killed", rows=rows,
                    reason=f"the run's process{f' (pid {pid})' if pid else ''} ended without a summary (kill -9, a "

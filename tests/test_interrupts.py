@@ -215,3 +215,26 @@ def test_mono_kill_9_then_recover(commands: list[Command], tmp_path: Path) -> No
     assert summary["rows"] == rows > 1 and summary["kind"] == "monolithic"
     again = subprocess.run([PY, "-m", "cosim.cli", "recover", str(out)], capture_output=True, text=True, timeout=60)
     assert again.returncode == 0 and "left as it is" in again.stdout
+
+
+def test_recover_fits_a_header_that_promises_more_rows(tmp_path: Path) -> None:
+    """A file written before the header was kept current (or cut mid-write): the header says the
+    whole run, fewer rows and a torn one follow. Recover keeps the whole rows and says so."""
+    from cosim import salvage
+    from cosim.scenario import load
+
+    sc = load(SHORT)
+    (tmp_path / "scenario.json").write_text(json.dumps(sc.data))
+    rows = np.zeros(10, timeseries.DTYPE)
+    rows["t_s"] = np.arange(10) * sc.micro_step
+    with open(tmp_path / timeseries.FILENAME, "wb") as fh:
+        np.lib.format.write_array_header_2_0(fh, {"descr": np.lib.format.dtype_to_descr(timeseries.DTYPE),
+                                                  "fortran_order": False, "shape": (45001,)})
+        fh.write(rows.tobytes() + b"\0" * 50)
+    with pytest.raises(ValueError):
+        np.load(tmp_path / timeseries.FILENAME)
+    said = salvage.salvage(tmp_path)
+    assert "10 rows (the header said 45001)" in said[0]
+    assert np.array_equal(np.load(tmp_path / timeseries.FILENAME), rows)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["status"] == "killed" and summary["rows"] == 10 and "9 of 45000 steps" in summary["reason"]
