@@ -15,7 +15,9 @@ Protocol, master side (docs/protocol.md):
    names after the step deadline, aborts the run at once, naming it and the step;
 5. ``stop`` (ok or error), collect the participants' ``bye`` statistics, write ``summary.json``.
 
-Exit codes: 0 run complete, 1 run aborted (participant lost, divergence), 2 bad input.
+Exit codes: 0 run complete, 1 run aborted (participant lost, divergence, a full disk) or an output
+cut short (the recording), 2 bad input (an output place that cannot be written too), 128 + the
+signal's number when stopped by SIGINT or SIGTERM (``cosim.interrupts``, ``cosim.rundir``).
 """
 
 from __future__ import annotations
@@ -26,16 +28,16 @@ import queue
 import shlex
 import signal
 import sys
-import threading
 import time
 import uuid
 from pathlib import Path
 
-from cosim import auth, codec
+from cosim import auth, codec, interrupts, timeseries
 from cosim.algorithms import CouplingError
 from cosim.extras import missing
+from cosim.observer import Feed
 from cosim.progress import Progress, Reminder
-from cosim.rundir import prepare_out, write_json, write_run_dir
+from cosim.rundir import OutputError, begin, check_writable, check_writable_file, finish, prepare_out, storage_reason
 from cosim.scenario import ScenarioError, load
 from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, endpoints, process_config
 from cosim.usage import INIT_TIMEOUT_RANGE, STEP_TIMEOUT_RANGE, OneLineParser, UserError, check_environment, seconds
@@ -190,6 +192,7 @@ def _main(argv: list[str] | None) -> int:
         check_environment()
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    interrupts.install()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s master: %(message)s", stream=sys.stderr)
     if args.scenario is None or args.out is None:
         print(f"error: {'a scenario file (argument or COSIM_SCENARIO)' if args.scenario is None else '--out (or COSIM_OUT)'}"
@@ -206,25 +209,41 @@ def _main(argv: list[str] | None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:
-        bus = Bus(args.run, process_config(args.mode, args.listen, args.connect, hub=True), auth.load())
-    except (ValueError, TransportError) as exc:
+        key = auth.load()  # no key, no run: before anything is made
+    except auth.RunKeyError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
+    try:
+        check_writable(out, "--out")
+        if args.record:
+            check_writable_file(Path(args.record), "--record")
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        bus = Bus(args.run, process_config(args.mode, args.listen, args.connect, hub=True), key)
+    except (ValueError, TransportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     try:
         prepare_out(out, args.force)
     except UserError:
         bus.close()
         raise
-    write_run_dir(out, sc)
+    try:
+        begin(out, sc, "cosim-distributed", run=args.run)
+    except OutputError as exc:
+        bus.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     # Observers run in their own niced processes, fed from this bus's tap (cosim.observer): the
     # master sees every message of the protocol in the order it acted on them.
-    from cosim.observer import Feed
-
     observers: list[Feed] = []
     if args.record:
         observers.append(Feed("recorder", ["record", "--stdin", "--run", bus.run, "--out", args.record, "--scenario",
-                                           args.scenario, "--scenario-json", str(out / "scenario.json"), "--nice", "10"]))
+                                           args.scenario, "--scenario-json", str(out / "scenario.json"), "--nice", "10"],
+                              output=args.record))
     if args.rerun:
         problem = missing("rerun")  # the view extra: a node image runs without it
         if problem is None:
@@ -240,27 +259,19 @@ def _main(argv: list[str] | None) -> int:
             bus.close()
             return 2
         observers.append(Feed("view", ["view", "--stdin", "--run", bus.run, "--rerun", *args.rerun]
-                              + (["--reference", args.reference] if args.reference else [])))
+                              + (["--reference", args.reference] if args.reference else []),
+                              output=args.rerun[1] if args.rerun[0] == "save" and len(args.rerun) > 1 else None))
     for feed in observers:
         bus.taps.append(feed.tap)
     proxies: dict[str, Checked] = {}
     inbox = Inbox(bus, log)
-    status, reason, code = "error", "", 1
-    result = None
+    status, reason, code = "aborted", "", 1
+    tally = harness.Tally()
     start = time.perf_counter()
-    finishing = [False]
     router: str | None = None
     network_gone = False
     watchdog: Watchdog | None = None
-
-    def on_sigterm(signum: int, frame: object) -> None:
-        # docker compose stops every container once one exits (--exit-code-from): during the run
-        # that is an interrupt; after it, the outputs are being written and get finished first
-        if not finishing[0]:
-            raise KeyboardInterrupt
-
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, on_sigterm)
+    progress: Progress | None = None
     try:
         bus.token("master", uuid.uuid4().hex[:12])
         reach = endpoints(args.connect, "COSIM_CONNECT") or endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
@@ -283,53 +294,72 @@ def _main(argv: list[str] | None) -> int:
         progress = Progress("master", sc.n_macro, enabled=not args.quiet)
         granter = Granter(bus, proxies, sc.n_macro, step_wall)
         watchdog.start()
-        result = harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]),
-                             started=granter.started, after_step=granter.after_step)
-        finishing[0] = True
-        progress.close()
+        harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]),
+                    started=granter.started, after_step=granter.after_step, tally=tally)
+        interrupts.finishing()
         status, reason, code = "ok", "run complete", 0
     except HandshakeError as exc:
-        finishing[0] = True
+        interrupts.finishing()
         reason, code = str(exc), 2
     except (ParticipantLostError, CouplingError) as exc:
-        finishing[0] = True
+        interrupts.finishing()
         report = lost_report(bus, proxies, router) if isinstance(exc, ParticipantLostError) else ""
         network_gone = "no Zenoh router" in report or "does not answer" in report  # nobody can say bye
         reason, code = str(exc) + report, 1
         log.error("aborting run %s: %s", args.run, reason)
-    except KeyboardInterrupt:
-        finishing[0] = True
-        reason, code = "interrupted", 130
+    except interrupts.Interrupted as exc:
+        interrupts.finishing()
+        status, reason, code = "interrupted", exc.reason, exc.code
+        log.warning("run %s %s at macro step %d; writing the outputs", args.run, reason, tally.macro_steps)
+    except KeyboardInterrupt:  # the default SIGINT handler (this main in a thread other than the main one)
+        status, reason, code = "interrupted", "interrupted", 130
+    except OSError as exc:  # an output that cannot be written (a full disk): what fit is kept
+        interrupts.finishing()
+        reason, code = storage_reason(exc), 1
+        log.error("aborting run %s: %s", args.run, reason)
     finally:
-        finishing[0] = True
+        interrupts.finishing()
         if watchdog is not None:
             watchdog.stop()
-        if threading.current_thread() is threading.main_thread():
-            # ignored for good, not by on_sigterm: Python resets its handlers to the default while
-            # the interpreter shuts down, and compose's stop, sent when robot or workpiece exit
-            # first, then killed a finished master (exit 143; seen under load in deploy/e2e.sh)
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if progress is not None:
+            progress.close()  # a bar half drawn on a terminal ends its line before anything else is said
         try:
-            bus.publish("master", Stop(run=bus.run, status=status, reason=reason))  # type: ignore[arg-type]
+            bus.publish("master", Stop(run=bus.run, status="ok" if status == "ok" else "error", reason=reason))
             deadline = time.monotonic() + (2.0 if code == 0 else 0.0 if network_gone else 0.5)
             stats = inbox.collect_byes(deadline)
         finally:
             bus.close(timeout_s=2.0 if code == 0 else 0.5)
-            for feed in observers:
-                feed.close()
+            incomplete = [gap for feed in observers if (gap := observer_gap(feed, feed.close(), out)) is not None]
     wall = time.perf_counter() - start
-    summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
+    if status == "ok" and incomplete:
+        status, reason, code = "incomplete", "run complete, but " + "; ".join(i["why"] for i in incomplete), 1
+    result = tally.result()
+    summary = harness.summary(sc, result, "cosim-distributed")
     refused = {"master": dict(bus.refused)} | {n: b["refused"] for n, b in stats.items() if b and b.get("refused")}
-    summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3), rejected=inbox.rejected,
-                   authenticated=bus.secret is not None,
+    summary.update(rows=timeseries.count(out / timeseries.FILENAME), run=args.run, status=status, reason=reason,
+                   total_wall_s=round(wall, 3), rejected=inbox.rejected, authenticated=bus.secret is not None,
                    key_id=auth.fingerprint(bus.secret) if bus.secret is not None else None,
                    refused=refused, attacked=bool(bus.refused) or len(refused) > 1,
-                   master_cpu_s=round(time.process_time(), 3),
+                   master_cpu_s=round(time.process_time(), 3), incomplete=incomplete,
                    participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
                                  for n, p in proxies.items()})
-    write_json(out / "summary.json", summary)
+    if not finish(out, summary) and code == 0:
+        code = 1
     if code == 0:
-        log.info("run %s complete: %d macro steps in %.2f s", args.run, result.macro_steps if result else 0, wall)
+        log.info("run %s complete: %d macro steps in %.2f s", args.run, result.macro_steps, wall)
     else:
         print(f"error: {reason}", file=sys.stderr)
     return code
+
+
+def observer_gap(feed: Feed, code: int | None, out: Path) -> dict[str, str] | None:
+    """What is missing from an observer's output (a recording cut short), or None; the file is
+    named relative to the run directory ``out`` if it is in it."""
+    if feed.output is None or (code == 0 and not feed.broken):  # a live view writes no output of the run
+        return None
+    how = f"exited with {code}" if code is not None and code >= 0 else \
+        f"was killed by {signal.Signals(-code).name}" if code is not None else "did not finish"
+    what = Path(feed.output).name if Path(feed.output).resolve().parent == out.resolve() else feed.output
+    return {"file": what, "why": f"the {feed.name} {how} after {feed.sent} messages were sent to it: {what} is "
+                                 f"missing or cut" + (" (cosim recover can rewrite what it holds)" if
+                                                      what.endswith(".mcap") else "")}
