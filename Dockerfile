@@ -48,8 +48,8 @@ WORKDIR /app
 COPY scenarios scenarios
 # compile the numba kernels once, into the image (the cache is keyed on the sources; a different
 # CPU at run time only costs a recompilation); any uid may add to it (compose's COSIM_UID)
-RUN cosim run scenarios/short.toml --out /tmp/warm --quiet --set scenario.duration_s=0.02 \
- && cosim mono scenarios/short.toml --out /tmp/warm --quiet --set scenario.duration_s=0.02 \
+RUN cosim run scenarios/short.toml --out /tmp/warm/run --quiet --set scenario.duration_s=0.02 \
+ && cosim mono scenarios/short.toml --out /tmp/warm/mono --quiet --set scenario.duration_s=0.02 \
  && rm -rf /tmp/warm && chmod -R a+rwX /opt/cosim-cache
 USER cosim
 EXPOSE 7447
