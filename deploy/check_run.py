@@ -78,10 +78,10 @@ def check_run(run_dir: Path, host_dir: Path) -> None:
 def check_drill(run_dir: Path, node: str) -> None:
     s = summary(run_dir)
     reason = str(s.get("reason", ""))
-    if s.get("status") != "error" or node not in reason:
+    if s.get("status") != "aborted" or node not in reason:
         raise CheckError(f"{run_dir}/summary.json: status {s.get('status')!r}, reason {reason!r}: "
-                         f"expected an error naming {node}")
-    print(f"summary: status error, {reason}")
+                         f"expected aborted, naming {node}")
+    print(f"summary: status aborted, {reason}")
     ts = np.load(run_dir / "timeseries.npy")
     if len(ts) < 2 or not np.all(np.diff(ts["t_s"]) > 0):
         raise CheckError(f"{run_dir}/timeseries.npy: {len(ts)} rows, expected the steps before the loss")
