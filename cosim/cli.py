@@ -96,12 +96,19 @@ def cmd_mono(args: argparse.Namespace) -> int:
     write_json(out / "summary.json", summary)
     print(f"mono: {sc.n_steps} steps of {sc.micro_step:g} s in {result.wall_s:.2f} s wall "
           f"({result.compute_s:.2f} s stepping) -> {out}/timeseries.npy")
+    _warn_misses(result.search_misses)
     if recording is not None:
         t0 = time.perf_counter()
         recording.close(summary)
         print(f"recorded {recording.log.written} messages in {time.perf_counter() - t0 + result.wall_s:.2f} s "
               f"-> {out}/{FILENAME}")
     return 0
+
+
+def _warn_misses(misses: int | None) -> None:
+    if misses:
+        print(f"warning: {misses} chip-search misses (a pass of a tooth not found where the geometry allows: "
+              "the chip thickness there is wrong; see summary.json chip_search_misses)", file=sys.stderr)
 
 
 def cmd_forces(args: argparse.Namespace) -> int:
@@ -154,6 +161,7 @@ def cmd_forces(args: argparse.Namespace) -> int:
     print("  Altintas closed form [N]   " + ", ".join(f"{v:8.3f}" for v in closed) +
           "   (h = c sin phi; whole revolutions, steady cut)")
     print("         peak |F| [N]        " + ", ".join(f"{v:8.3f}" for v in peaks))
+    _warn_misses(int(cut.misses[0]))
     return 0
 
 
@@ -177,12 +185,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 1
     progress.close()
     c = sc["cosim"]
-    write_json(out / "summary.json", harness.summary(sc, result, "cosim-inprocess"))
+    summary = harness.summary(sc, result, "cosim-inprocess")
+    write_json(out / "summary.json", summary)
     print(f"run: {result.macro_steps} macro steps of {sc.macro_step:g} s ({c['scheme']}) in {result.wall_s:.2f} s "
           f"wall, {result.mean_iterations:.2f} iterations per step -> {out}/timeseries.npy")
     if result.not_converged:
         print(f"warning: {result.not_converged} macro steps did not converge within "
               f"cosim.max_iterations = {c['max_iterations']}", file=sys.stderr)
+    _warn_misses(summary["chip_search_misses"])
     return 0
 
 

@@ -88,7 +88,7 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
                         inputs=codec.ports(template.inputs), outputs=codec.ports(template.outputs),
                         columns=list(template.columns), capabilities=["save-restore", "polynomial-inputs",
                                                                       "direct-data-plane"])
-    stats = {"steps": 0, "commands": 0, "restores": 0, "rejected": 0, "compute_s": 0.0}
+    stats: dict[str, Any] = {"steps": 0, "commands": 0, "restores": 0, "rejected": 0, "compute_s": 0.0}
     rejected_kinds: set[str] = set()
 
     def reject(reason: str) -> None:
@@ -212,6 +212,7 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             if (stop := decoded("stop", payload)) is None:
                 continue
             stats["cpu_s"] = time.process_time()
+            stats["counters"] = model.counters()
             bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
             # give the bye time to leave before the session (and the token) closes
             time.sleep(0.2)

@@ -82,6 +82,12 @@ class Participant(ABC):
         participant saw it (its own force or velocity, and the other side's as received)."""
         return 0.0
 
+    def counters(self) -> dict[str, int]:
+        """Model events over the accepted steps (abandoned iterations do not count) that make its
+        results suspect, by name, e.g. the workpiece's ``chip_search_misses``; every run's
+        ``summary.json`` reports them."""
+        return {}
+
     def close(self) -> None:
         """Release resources."""
         return None

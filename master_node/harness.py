@@ -48,6 +48,14 @@ class RunResult:
     max_iterations: int
     not_converged: int
     energy_residual_J: float
+    counters: dict[str, dict[str, int]]  # participant -> Participant.counters() at the end
+
+
+def chip_search_misses(counters: dict[str, dict[str, int] | None]) -> int | None:
+    """The run's chip-search misses from its participants' counters; None if one did not say."""
+    if any(c is None for c in counters.values()):
+        return None
+    return sum(c.get("chip_search_misses", 0) for c in counters.values() if c is not None)
 
 
 def summary(sc: Scenario, result: RunResult, kind: str) -> dict:
@@ -71,6 +79,8 @@ def summary(sc: Scenario, result: RunResult, kind: str) -> dict:
         "max_iterations": result.max_iterations,
         "not_converged_steps": result.not_converged,
         "energy_residual_J": result.energy_residual_J,
+        "chip_search_misses": chip_search_misses(dict(result.counters)),
+        "counters": result.counters,
         "timeseries": "timeseries.npy",
         "iterations": "iterations.npy",
     }
@@ -155,6 +165,7 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
             if progress is not None:
                 progress(done, total)
     wall = time.perf_counter() - start
+    counters = {p.name: p.counters() for p in (robot, workpiece)}
     for p in (robot, workpiece):
         p.close()
-    return RunResult(total, wall, sum_it / max(total, 1), max_it, master.not_converged, energy)
+    return RunResult(total, wall, sum_it / max(total, 1), max_it, master.not_converged, energy, counters)

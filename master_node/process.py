@@ -275,6 +275,9 @@ def main(argv: list[str] | None = None) -> int:
                 feed.close()
     wall = time.perf_counter() - start
     summary = harness.summary(sc, result, "cosim-distributed") if result else {"kind": "cosim-distributed"}
+    # the participants' counters travel in their byes (None: a participant left without one)
+    counters = {n: None if b is None else b["counters"] for n, b in stats.items()}
+    summary.update(chip_search_misses=harness.chip_search_misses(counters), counters=counters)
     summary.update(run=args.run, status=status, reason=reason, total_wall_s=round(wall, 3), rejected=inbox.rejected,
                    master_cpu_s=round(time.process_time(), 3),
                    participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
@@ -282,6 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     write_json(out / "summary.json", summary)
     if code == 0:
         log.info("run %s complete: %d macro steps in %.2f s", args.run, result.macro_steps if result else 0, wall)
+        if summary["chip_search_misses"]:
+            log.warning("%d chip-search misses in the workpiece's geometry (summary.json chip_search_misses)",
+                        summary["chip_search_misses"])
     else:
         print(f"error: {reason}", file=sys.stderr)
     return code

@@ -134,7 +134,8 @@ class Inbox:
                     member.bye = bye.stats
         return {name: None if m.bye is None else {"steps": m.bye.steps, "commands": m.bye.commands,
                                                    "restores": m.bye.restores, "rejected": m.bye.rejected,
-                                                   "compute_s": m.bye.compute_s, "cpu_s": m.bye.cpu_s}
+                                                   "compute_s": m.bye.compute_s, "cpu_s": m.bye.cpu_s,
+                                                   "counters": dict(m.bye.counters)}
                 for name, m in self.members.items()}
 
 

@@ -132,6 +132,8 @@ class Stats(msgspec.Struct, forbid_unknown_fields=True):
     rejected: int
     compute_s: float  # in the model's step
     cpu_s: float = 0.0  # the whole process, every thread (Zenoh's included)
+    # the model's Participant.counters() over the accepted steps, e.g. chip_search_misses
+    counters: dict[str, int] = {}
 
 
 class Bye(Message, tag="bye"):

@@ -118,6 +118,9 @@ def test_launch_is_bit_identical_to_in_process(scheme: str, tmp_path: Path) -> N
         bye = summary["participants"][name]["bye"]
         assert bye["steps"] == 2250 and bye["rejected"] == 0
     assert summary["rejected"] == 0
+    # the workpiece's chip-search count travels in its bye (cosim.participant counters)
+    assert summary["participants"]["workpiece"]["bye"]["counters"] == {"chip_search_misses": 0}
+    assert summary["chip_search_misses"] == 0
     its = np.load(out / "iterations.npy")
     assert summary["participants"]["robot"]["bye"]["commands"] == int(its["iterations"].sum())
 

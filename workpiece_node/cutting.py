@@ -33,10 +33,29 @@ from cosim.jit import njit
 P_R, P_RHO, P_LAM, P_HELIX, P_DZ, P_OMEGA = 0, 1, 2, 3, 4, 5
 P_KTC, P_KRC, P_KAC, P_KTE, P_KRE, P_KAE = 6, 7, 8, 9, 10, 11
 P_BX0, P_BX1, P_BY0, P_BY1 = 12, 13, 14, 15
-N_PARAMS = 16
+P_SEARCH = 16  # samples a crossing may lie from where the spindle angle puts it (search_window)
+N_PARAMS = 17
 
 FORCE_SIZE = 5  # Fx, Fy, Fz, torque, misses
-SEARCH_STEPS = 64  # how far (in samples) a crossing may lie from where the spindle angle puts it
+# How far the tool axis may move relative to the workpiece between a pass and now, in multiples
+# of the feed over that time: the feed, plus as much again for the vibration of robot, tool and
+# workpiece (their relative speed peaks at 1.19 times the feed and the tool tip's deflection at
+# 0.11 mm in scenarios/short.toml, which needs a reach of 1.36-1.54 times the feed travel at 1e-5
+# and 1.25e-6 s: `python bench/bench_accuracy.py --only-search`). A larger motion is counted as a miss.
+REACH_PER_FEED = 2.0
+
+
+def search_window(radius: float, omega: float, dt: float, back_s: float, feed_speed: float, runout: float) -> int:
+    """Samples to search either side of where the spindle angle puts a pass from ``back_s`` ago.
+
+    The pass is a circle of the tool radius about where the axis was then; the ray from where it is
+    now crosses it at an angle that differs from the spindle angle's by at most
+    asin(reach / radius), reach being how far the axis may have moved since
+    (``REACH_PER_FEED`` times the feed travel) plus twice the run-out (the pass may be another
+    flute's). One sample is added for the rounding of the lag and one for the sign test."""
+    reach = REACH_PER_FEED * feed_speed * back_s + 2.0 * runout
+    angle = math.asin(min(1.0, reach / radius))
+    return int(math.ceil(angle / (omega * dt))) + 2
 
 
 @dataclass
@@ -54,9 +73,14 @@ class Cutter:
     dt: float
 
     @property
+    def search(self) -> int:
+        """Samples the chip search walks from where the spindle angle puts a pass (search_window)."""
+        return int(self.params[P_SEARCH])
+
+    @property
     def history(self) -> int:
         """Samples of trajectory the chip search reads behind the newest one."""
-        return int(self.lags[:, :, 1].max()) + SEARCH_STEPS + 2
+        return int(self.lags[:, :, 1].max()) + self.search + 2
 
     @staticmethod
     def from_scenario(sc, dt: float, max_block: int = 1) -> Cutter:
@@ -101,7 +125,10 @@ class Cutter:
             # most recent pass first: it usually bounds the material, so the search stops early
             for col, (back, k) in enumerate(sorted(passes)):
                 lags[j, col] = (k, back)
-        hist = int(lags[:, :, 1].max()) + SEARCH_STEPS + 2
+        feed = cut["feed_per_tooth_mm"] * 1e-3 * n * omega / (2 * math.pi)
+        back = int(lags[:, :, 1].max())
+        p[P_SEARCH] = search_window(radius, omega, dt, back * dt, feed, p[P_RHO])
+        hist = back + int(p[P_SEARCH]) + 2
         ring = 1 << int(math.ceil(math.log2(hist + max_block + 2)))
         return Cutter(
             params=p,
@@ -177,9 +204,10 @@ def _block_interval(cx, cy, ux, uy, p):
 
 
 @njit(cache=True)
-def _pass_radius(tipx, tipy, layer, k, m0, m_lo, m_hi, cx, cy, ux, uy):
+def _pass_radius(tipx, tipy, layer, k, m0, m_lo, m_hi, search, cx, cy, ux, uy):
     """Distance from c along u at which tooth k's recorded trajectory crosses the ray, searched
-    from sample m0 (where the spindle angle says it is); -1 if no crossing near there."""
+    from sample m0 (where the spindle angle says it is) up to ``search`` samples either way; -1
+    if no crossing there."""
     mask = tipx.shape[2] - 1
     m = min(max(m0, m_lo), m_hi - 1)
     i = m & mask
@@ -189,7 +217,7 @@ def _pass_radius(tipx, tipy, layer, k, m0, m_lo, m_hi, cx, cy, ux, uy):
     found = False
     # Teeth turn clockwise: the signed distance to the ray falls through zero as time advances.
     if s > 0.0:
-        for _ in range(SEARCH_STEPS):
+        for _ in range(search):
             if m + 1 > m_hi:
                 break
             i1 = (m + 1) & mask
@@ -201,7 +229,7 @@ def _pass_radius(tipx, tipy, layer, k, m0, m_lo, m_hi, cx, cy, ux, uy):
             i = i1
             s = s1
     else:
-        for _ in range(SEARCH_STEPS):
+        for _ in range(search):
             if m - 1 < m_lo:
                 break
             i0 = (m - 1) & mask
@@ -233,7 +261,8 @@ def _pass_radius(tipx, tipy, layer, k, m0, m_lo, m_hi, cx, cy, ux, uy):
 def cutting_force(cx, cy, step, dt, p, psi, lagcs, lags, tipx, tipy, offs, out):
     """Force on the tool [Fx, Fy, Fz, torque, misses] at sample ``step + 1`` with the spindle axis
     at (cx, cy) in the workpiece frame. ``misses`` counts earlier passes whose crossing with a ray
-    was not found near where the spindle angle puts it (0 unless the tool moved wildly).
+    was not found within ``p[P_SEARCH]`` samples of where the spindle angle puts it (0 unless the
+    tool moved further than :func:`search_window` allows for; the material there is then wrong).
     Reads the trajectory up to sample ``step``; fills ``offs`` with the tip offsets so that
     :func:`commit_tips` can store this sample without recomputing."""
     theta = p[P_OMEGA] * (step + 1) * dt
@@ -253,7 +282,8 @@ def cutting_force(cx, cy, step, dt, p, psi, lagcs, lags, tipx, tipy, offs, out):
         for q in range(lags.shape[1]):
             if lags[j, q, 1] > hist:
                 hist = lags[j, q, 1]
-    m_lo = step - min(hist + SEARCH_STEPS, ring - 2)
+    search = int(p[P_SEARCH])
+    m_lo = step - min(hist + search, ring - 2)
     for layer in range(n_layers):
         for j in range(n_teeth):
             ox = offs[layer, j, 0]
@@ -268,7 +298,7 @@ def cutting_force(cx, cy, step, dt, p, psi, lagcs, lags, tipx, tipy, offs, out):
             r_mat = r_in
             for q in range(lags.shape[1]):
                 r = _pass_radius(tipx, tipy, layer, lags[j, q, 0], step + 1 - lags[j, q, 1], m_lo, m_hi,
-                                 cx, cy, ux, uy)
+                                 search, cx, cy, ux, uy)
                 if r < 0.0:
                     misses += 1
                 elif r > r_mat:

@@ -79,12 +79,12 @@ def taylor(x, v, a, dt):
 
 @njit(cache=True)
 def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs, lags, tipx, tipy, offs, u_poly,
-                      force_out, fc_buf, work):
+                      force_out, fc_buf, work, misses):
     """Advance ``state`` (5x3, rows S_*) by n micro steps from sample ``step``; the robot's
     position and velocity over the macro step are ``u_poly`` (ncoef x 6: x_r then v_r, in
     s = (t - t0)/(n dt)). Writes the coupling force at the end of the step to ``force_out``, the
     last cutting force to ``fc_buf`` and the work of the coupling force along the robot's velocity
-    as received (trapezoidal) to ``work[0]``."""
+    as received (trapezoidal) to ``work[0]``; ``misses[0]`` accumulates chip-search misses."""
     w = 0.0
     for i in range(n):
         s0 = i / n
@@ -102,6 +102,7 @@ def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs
             else:
                 cy = rel
         cutting_force(cx, cy, step + i, dt, cp, psi, lagcs, lags, tipx, tipy, offs, fc_buf)
+        misses[0] += fc_buf[4]
         for ax in range(3):
             xr0 = eval_poly(u_poly, s0, ax)
             vr0 = eval_poly(u_poly, s0, 3 + ax)

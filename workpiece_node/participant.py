@@ -30,9 +30,10 @@ class WorkpieceParticipant(Participant):
         self.force = np.zeros(3)
         self.last_input = np.zeros(6)  # x_r, v_r at the end of the last step
         self._work = np.zeros(1)
+        self._misses = np.zeros(1)  # chip-search misses over the accepted steps (restored with the state)
         self._coeffs: np.ndarray | None = None
         self._args: tuple = ()
-        self._saved: tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._saved: tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> WorkpieceParticipant:
@@ -61,11 +62,11 @@ class WorkpieceParticipant(Participant):
             self.last_input[:] = self._coeffs.sum(axis=0)
             self._coeffs = None
         self._saved = (self.state.copy(), self.step_index, self.fc.copy(), self.force.copy(),
-                       self.last_input.copy())
+                       self.last_input.copy(), float(self._misses[0]))
 
     def restore(self) -> None:
         assert self._saved is not None, "restore before save"
-        state, self.step_index, fc, force, last = self._saved
+        state, self.step_index, fc, force, last, self._misses[0] = self._saved
         self._coeffs = None
         self.state[:] = state
         self.fc[:] = fc
@@ -83,12 +84,15 @@ class WorkpieceParticipant(Participant):
             self._args = (*self.params.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs)
         coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
         workpiece_advance(self.state, step, n_micro, self.micro_step, *self._args, coeffs, self.force, self.fc,
-                          self._work)
+                          self._work, self._misses)
         self._coeffs = coeffs  # the input at s = 1 (their sum) is needed only by observe
         self.step_index = step + n_micro
 
     def end_step(self) -> np.ndarray:
         return self.force.copy()
+
+    def counters(self) -> dict[str, int]:
+        return {"chip_search_misses": int(self._misses[0])}
 
     def interface_work(self) -> float:
         return float(self._work[0])
