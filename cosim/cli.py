@@ -105,6 +105,26 @@ def cmd_mono(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reference(args: argparse.Namespace) -> int:
+    sc = _scenario(args)
+    if args.levels is not None and args.levels < 3:
+        raise UserError(f"--levels = {args.levels}: expected at least 3 (the observed order needs three)")
+    if args.ratio is not None and args.ratio < 2:
+        raise UserError(f"--ratio = {args.ratio}: expected an integer of at least 2")
+    from cosim import reference
+
+    out = Path(args.out)
+    levels = args.levels or reference.LEVELS
+    progress = Progress("reference", levels, enabled=not args.quiet)
+    summary = reference.converged(sc, out, levels, args.ratio or reference.RATIO, args.jobs, progress=progress)
+    progress.close()
+    print(reference.table(summary))
+    print(f"reference: {levels} levels (ratio {summary['ratio']}) in {summary['wall_time_s']:.1f} s wall "
+          f"({summary['compute_s']:.1f} s stepping) -> {out}/timeseries.npy, {out}/summary.json")
+    _warn_misses(summary["chip_search_misses"])
+    return 0
+
+
 def _warn_misses(misses: int | None) -> None:
     if misses:
         print(f"warning: {misses} chip-search misses (a pass of a tooth not found where the geometry allows: "
@@ -581,6 +601,16 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--run", help="run id in the recording (default: mono-<random>)")
     m.add_argument("--no-record", action="store_true", help="do not record the time series to OUT/run.mcap")
     m.set_defaults(func=cmd_mono)
+
+    rf = sub.add_parser("reference", help="converged reference: mono at refined micro steps, Richardson-extrapolated, "
+                                          "with the observed order and the error of every level")
+    _add_scenario(rf)
+    rf.add_argument("--out", required=True, help="output directory (timeseries.npy: the reference for cosim compare, "
+                                                 "summary.json, levels/)")
+    rf.add_argument("--levels", type=int, help="micro steps dt, dt/r, ...; the last three are extrapolated (default 4)")
+    rf.add_argument("--ratio", type=int, help="refinement ratio r (default 2)")
+    rf.add_argument("--jobs", type=int, help="levels run side by side (default: the number of cores)")
+    rf.set_defaults(func=cmd_reference)
 
     f = sub.add_parser("forces", help="cutting forces of a rigid tool at the nominal feed")
     _add_scenario(f)

@@ -99,23 +99,35 @@ def _check_scenarios(a: Run, b: Run) -> None:
                                f"{sb.get(key)!r} in {b.path}")
 
 
+def indicators(err: np.ndarray) -> dict[str, Any]:
+    """Eqs. 1-3 of an error ``err[k, i]`` (dof k of ``timeseries.DOFS``, the N_inc instants i)."""
+    n_inc = err.shape[1]
+    return {
+        "rmse_m": {q: float(np.sqrt(np.mean(e * e))) for q, e in zip(timeseries.DOFS, err, strict=True)},
+        "max_abs_error_m": {q: float(np.abs(e).max()) for q, e in zip(timeseries.DOFS, err, strict=True)},
+        "mean_total_error_m": float(err.sum() / n_inc),
+        "mean_total_abs_error_m": float(np.abs(err).sum() / n_inc),
+    }
+
+
+def dof_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a - b`` per dof at the N_inc instants after t_0 (rows already on one grid)."""
+    return np.stack([a[q] - b[q] for q in timeseries.DOFS])[:, 1:]
+
+
 def compare(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
     """Indicators of run A (co-simulation) against run B (reference)."""
     a, b = Run.open(run_a), Run.open(run_b)
     _check_scenarios(a, b)
     ra, rb = _aligned(a, b)
-    err = np.stack([ra[q] - rb[q] for q in timeseries.DOFS])[:, 1:]  # N_inc instants after t_0
-    n_inc = err.shape[1]
+    err = dof_error(ra, rb)
     result: dict[str, Any] = {
         "run": str(a.path),
         "reference": str(b.path),
         "macro_step_s": a.summary.get("macro_step_s", a.step),
         "scheme": a.summary.get("scheme", a.summary.get("kind")),
-        "n_inc": n_inc,
-        "rmse_m": {q: float(np.sqrt(np.mean(e * e))) for q, e in zip(timeseries.DOFS, err, strict=True)},
-        "max_abs_error_m": {q: float(np.abs(e).max()) for q, e in zip(timeseries.DOFS, err, strict=True)},
-        "mean_total_error_m": float(err.sum() / n_inc),
-        "mean_total_abs_error_m": float(np.abs(err).sum() / n_inc),
+        "n_inc": err.shape[1],
+        **indicators(err),
         "energy_residual_J": float(a.summary.get("energy_residual_J", 0.0)) - float(b.summary.get("energy_residual_J", 0.0)),
         "mean_iterations": a.summary.get("mean_iterations"),
     }

@@ -158,17 +158,21 @@ class Monolithic:
 
 def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
         progress: Callable[[int, int], None] | None = None,
-        sink: Callable[[np.ndarray], None] | None = None) -> MonoResult:
+        sink: Callable[[np.ndarray], None] | None = None, stride: int = 1) -> MonoResult:
     """Run the whole scenario, streaming ``timeseries.npy`` into ``out_dir`` (and every block of
-    rows, in order, to ``sink``: the MCAP recording)."""
+    rows, in order, to ``sink``: the MCAP recording). ``stride``: keep every stride-th row (a
+    fine level of ``cosim reference`` on a coarser grid); the peaks are over every step."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     mono = Monolithic(sc)
     total = sc.n_steps
+    if total % stride:
+        raise ValueError(f"{total} micro steps are not a whole number of strides of {stride}")
+    chunk = -(-chunk // stride) * stride
     buf = np.zeros((chunk, NCOLS))
     peaks = np.zeros(NCOLS)
     start = time.perf_counter()
-    with TimeSeriesWriter(out_dir / "timeseries.npy", total + 1) as writer:
+    with TimeSeriesWriter(out_dir / "timeseries.npy", total // stride + 1) as writer:
         first = mono.initial_row()
         writer.write(first)
         if sink is not None:
@@ -182,7 +186,7 @@ def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
             mono.advance(n, buf)
             compute += time.perf_counter() - t0
             block = buf[:n]
-            writer.write(block)
+            writer.write(block[stride - 1::stride] if stride > 1 else block)
             if sink is not None:
                 sink(block)
             np.maximum(peaks, np.abs(block).max(axis=0), out=peaks)
@@ -191,7 +195,7 @@ def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
                 progress(done, total)
     wall = time.perf_counter() - start
     peak = {name: float(peaks[i]) for i, name in enumerate(NAMES) if name != "t_s"}
-    return MonoResult(total + 1, wall, compute, peak, int(mono.misses[0]))
+    return MonoResult(total // stride + 1, wall, compute, peak, int(mono.misses[0]))
 
 
 __all__ = ["Monolithic", "run", "MonoResult", "record_row", "DTYPE", "BETA", "GAMMA"]
