@@ -220,7 +220,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from cosim import metrics
 
     try:
-        result = metrics.compare(args.run, args.reference)
+        result = metrics.split(args.run, args.reference, args.converged) if args.converged else \
+            metrics.compare(args.run, args.reference)
     except metrics.CompareError as exc:
         raise UserError(str(exc)) from None
     print(metrics.markdown(result))
@@ -632,6 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("compare", help="accuracy of a run against a reference (eqs. 1-3, energy residual)")
     c.add_argument("run", help="run directory (the co-simulation)")
     c.add_argument("reference", help="reference run directory (usually cosim mono)")
+    c.add_argument("--converged", help="a cosim reference directory: adds the error split (coupling against "
+                                       "REFERENCE, discretisation of REFERENCE, total against CONVERGED)")
     c.add_argument("--json", help="where to write the JSON (default RUN/compare.json)")
     c.set_defaults(func=cmd_compare)
 

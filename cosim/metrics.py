@@ -30,6 +30,8 @@ class CompareError(ValueError):
 
 
 PHYSICS_SECTIONS = ("robot", "tool", "workpiece", "cutting", "trajectory")
+CONVERGED = "converged-reference"  # summary kind of cosim reference
+SPLIT = ("coupling", "discretisation", "total")
 
 
 @dataclass
@@ -70,26 +72,31 @@ class Run:
         return float(t[1] - t[0]) if len(t) > 1 else 0.0
 
 
-def _aligned(a: Run, b: Run) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of a and b at the instants of the coarser grid."""
-    ta, tb = a.series["t_s"], b.series["t_s"]
-    coarse, fine = (a, b) if a.step >= b.step else (b, a)
-    ratio = coarse.step / fine.step if fine.step > 0 else 0.0
-    k = int(round(ratio))
-    tc, tf = coarse.series["t_s"], fine.series["t_s"]
-    if k < 1 or abs(ratio - k) > 1e-9 * ratio or len(tf) < (len(tc) - 1) * k + 1 or \
-            not np.allclose(tf[: (len(tc) - 1) * k + 1 : k], tc, rtol=0, atol=1e-9 * max(coarse.step, 1e-300)):
-        raise CompareError(f"time grids do not match: {a.path} has {len(ta)} rows every {a.step:g} s, "
-                           f"{b.path} has {len(tb)} rows every {b.step:g} s (expected one grid inside the other)")
-    rows_f = fine.series[: (len(tc) - 1) * k + 1 : k]
-    return (coarse.series, rows_f) if coarse is a else (rows_f, coarse.series)
+def _aligned(*runs: Run) -> list[np.ndarray]:
+    """Rows of every run at the instants of the coarsest grid."""
+    coarse = max(runs, key=lambda r: r.step)
+    tc = coarse.series["t_s"]
+    out = []
+    for fine in runs:
+        ratio = coarse.step / fine.step if fine.step > 0 else 0.0
+        k = int(round(ratio))
+        tf = fine.series["t_s"]
+        if k < 1 or abs(ratio - k) > 1e-9 * ratio or len(tf) < (len(tc) - 1) * k + 1 or \
+                not np.allclose(tf[: (len(tc) - 1) * k + 1 : k], tc, rtol=0, atol=1e-9 * max(coarse.step, 1e-300)):
+            raise CompareError(f"time grids do not match: {coarse.path} has {len(tc)} rows every {coarse.step:g} s, "
+                               f"{fine.path} has {len(tf)} rows every {fine.step:g} s (expected one grid inside the "
+                               "other)")
+        out.append(fine.series[: (len(tc) - 1) * k + 1 : k])
+    return out
 
 
 def _check_scenarios(a: Run, b: Run) -> None:
+    # a converged reference stands for every micro step (it is their limit)
+    converged = CONVERGED in (a.summary.get("kind"), b.summary.get("kind"))
     for section in PHYSICS_SECTIONS + ("scenario",):
         sa, sb = dict(a.scenario.get(section, {})), dict(b.scenario.get(section, {}))
         if section == "scenario":
-            for key in ("name", "description"):
+            for key in ("name", "description") + (("micro_step_s",) if converged else ()):
                 sa.pop(key, None)
                 sb.pop(key, None)
         if sa != sb:
@@ -134,6 +141,25 @@ def compare(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
     return result
 
 
+def split(run: str | Path, reference: str | Path, converged: str | Path) -> dict[str, Any]:
+    """:func:`compare` of ``run`` against ``reference`` (mono at the run's micro step: the coupling
+    error), plus ``split``: per indicator the coupling error, the discretisation error of that mono
+    (against ``converged``, cosim reference) and the total error (run against ``converged``), all
+    on the run's instants, so that the signed errors add up: total = coupling + discretisation."""
+    result = compare(run, reference)
+    a, b, c = Run.open(run), Run.open(reference), Run.open(converged)
+    if c.summary.get("kind") != CONVERGED:
+        raise CompareError(f"{c.path}: not a converged reference (summary kind {c.summary.get('kind')!r}; "
+                           "expected the output of cosim reference)")
+    _check_scenarios(b, c)
+    ra, rb, rc = _aligned(a, b, c)
+    result["converged"] = str(c.path)
+    result["converged_error"] = c.summary.get("estimated_error")
+    result["split"] = {"coupling": indicators(dof_error(ra, rb)), "discretisation": indicators(dof_error(rb, rc)),
+                       "total": indicators(dof_error(ra, rc))}
+    return result
+
+
 def markdown(result: dict[str, Any]) -> str:
     lines = [
         f"Run `{result['run']}` against `{result['reference']}` ({result['n_inc']} instants, "
@@ -154,4 +180,27 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     if result.get("mean_iterations") is not None:
         lines.append(f"| mean iterations per macro step | {result['mean_iterations']:.3f} |")
+    if "split" in result:
+        lines += ["", split_markdown(result)]
+    return "\n".join(lines)
+
+
+def split_markdown(result: dict[str, Any]) -> str:
+    """The error split as one table: per dof RMSE (eq. 3) and max |e| (eq. 1), then eq. 2."""
+    sp, ref = result["split"], result.get("converged_error") or {}
+    lines = [f"Error split against the converged reference `{result['converged']}` (coupling: the run against "
+             "`" + result["reference"] + "`; discretisation: that reference against the converged one; total: the run "
+             "against the converged one)", "",
+             "| dof | coupling RMSE [m] | discretisation RMSE [m] | total RMSE [m] | coupling max [m] | "
+             "discretisation max [m] | total max [m] | converged reference's own RMSE [m] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for q in timeseries.DOFS:
+        own = ref.get("rmse_m", {}).get(q)
+        lines.append(f"| {q[:-2]} | " + " | ".join(f"{sp[s]['rmse_m'][q]:.3e}" for s in SPLIT) + " | " +
+                     " | ".join(f"{sp[s]['max_abs_error_m'][q]:.3e}" for s in SPLIT) +
+                     f" | {'-' if own is None else f'{own:.1e}'} |")
+    for key, label in (("mean_total_error_m", "eq. 2 signed"), ("mean_total_abs_error_m", "eq. 2 absolute")):
+        own = ref.get(key)
+        lines.append(f"| {label} | " + " | ".join(f"{sp[s][key]:.3e}" for s in SPLIT) + " | | | | " +
+                     f"{'-' if own is None else f'{own:.1e}'} |")
     return "\n".join(lines)
