@@ -241,7 +241,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from cosim import report
 
     try:
-        result = report.write_report(args.dir, args.out, args.timing_run, args.timing_mono)
+        result = report.write_report(args.dir, args.out, args.timing_run, args.timing_mono, converged=args.converged)
     except report.ReportError as exc:
         raise UserError(str(exc)) from None
     print(f"report: {len(result.figures)} figures -> {result.path}")
@@ -382,23 +382,29 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     _scenario(args)  # the one-line error for a bad scenario, before anything runs
     try:
-        hs = [float(v) for v in args.h.split(",") if v.strip()]
+        hs = [float(v) for v in args.h.split(",") if v.strip()] if args.h else list(sweep.DEFAULT_HS)
     except ValueError:
         raise UserError(f"--h = {args.h!r}: expected comma-separated macro steps in s, e.g. 1e-5,1e-4") from None
     schemes = [v.strip() for v in args.scheme.split(",") if v.strip()]
     for scheme in schemes:  # same validation as the file, for each combination
         for h in hs:
             load(args.scenario, args.set + [f"cosim.scheme={scheme}", f"cosim.macro_step_s={h!r}"])
+    if args.converged and not (Path(args.converged) / "summary.json").is_file():
+        raise UserError(f"--converged {args.converged}: no summary.json there (expected a cosim reference directory)")
+    converged: Path | bool = Path(args.converged) if args.converged else not args.no_converged
     try:
-        result = sweep.sweep(args.scenario, hs, schemes, Path(args.out), args.set, args.jobs)
+        result = sweep.sweep(args.scenario, hs, schemes, Path(args.out), args.set, args.jobs, converged=converged)
     except RuntimeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print("| scheme | h [s] | status | mean total error [m] | RMSE q7 [m] |")
-    print("|---|---|---|---|---|")
+    print("| scheme | h [s] | status | mean total error, coupling [m] | RMSE q7, coupling [m] | "
+          "mean total abs error, total [m] |")
+    print("|---|---|---|---|---|---|")
     for e in result["runs"]:
         m = e.get("metrics")
-        cells = (f"{m['mean_total_error_m']:.3e} | {m['rmse_m']['q7_m']:.3e}" if m else f"{e.get('reason', '')} | -")
+        total = m["split"]["total"]["mean_total_abs_error_m"] if m and "split" in m else None
+        cells = (f"{m['mean_total_error_m']:.3e} | {m['rmse_m']['q7_m']:.3e} | "
+                 f"{'-' if total is None else f'{total:.3e}'}" if m else f"{e.get('reason', '')} | - | -")
         print(f"| {e['scheme']} | {e['h']:g} | {e['status']} | {cells} |")
     return 0
 
@@ -675,10 +681,14 @@ def build_parser() -> argparse.ArgumentParser:
     ex.set_defaults(func=cmd_export)
     sw = sub.add_parser("sweep", help="one co-simulation per macro step (and scheme), each against one mono run")
     _add_scenario(sw)
-    sw.add_argument("--h", required=True, help="comma-separated macro steps in s, e.g. 1e-5,2e-5,1e-4")
+    sw.add_argument("--h", help="comma-separated macro steps in s (default 1e-5,2e-5,5e-5,1e-4,2e-4,5e-4,1e-3,2e-3,"
+                                "5e-3,1e-2)")
     sw.add_argument("--scheme", default="iterative", help="comma-separated schemes (default iterative)")
     sw.add_argument("--out", required=True, help="output directory (one run directory per case, sweep.json)")
     sw.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
+    sw.add_argument("--converged", help="an existing cosim reference directory for the total error (default: one is "
+                                        "computed into OUT/converged)")
+    sw.add_argument("--no-converged", action="store_true", help="no converged reference: coupling errors only")
     sw.set_defaults(func=cmd_sweep)
     rpt = sub.add_parser("report", help="the paper's figures and tables from a sweep directory (report.md, figures/)")
     rpt.add_argument("dir", help="a cosim sweep --out directory (sweep.json, mono/, one run directory per case)")
@@ -686,6 +696,8 @@ def build_parser() -> argparse.ArgumentParser:
     rpt.add_argument("--timing-run", help="co-simulation run directory for the wall-time table, e.g. from cosim launch "
                                           "at h = 1e-4 s (default: the sweep's run, which ran in parallel)")
     rpt.add_argument("--timing-mono", help="cosim mono run directory for the wall-time table (default: the sweep's)")
+    rpt.add_argument("--converged", help="a cosim reference directory for the total error and the split (default: the "
+                                         "sweep's own, if it made one)")
     rpt.set_defaults(func=cmd_report)
 
     rp = sub.add_parser("replay", help="replay an MCAP recording (into Rerun)")

@@ -7,7 +7,8 @@ interface energy residual the paper left out.
 - eq. 3, ``RMSE_k = sqrt(sum_t e_k(t)^2 / N_inc)``;
 - energy residual: sum over the macro steps of (work of the coupling force on the robot) minus
   (work of the coupling force along the robot's motion as the workpiece side saw it); zero for a
-  monolithic run, where both sides see the same force and velocity.
+  monolithic run, where both sides see the same force and velocity. The signed sum cancels
+  between steps, so the sum of the per-step absolute values is given beside it.
 
 The sums run over the N_inc = (t_f - t_0) / h instants t_0 + h ... t_f of the coarser run; the
 finer run is sampled there, which requires its grid to contain the coarser one exactly.
@@ -136,9 +137,22 @@ def compare(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
         "n_inc": err.shape[1],
         **indicators(err),
         "energy_residual_J": float(a.summary.get("energy_residual_J", 0.0)) - float(b.summary.get("energy_residual_J", 0.0)),
+        "energy_residual_abs_J": energy_residual_abs(a.path),
         "mean_iterations": a.summary.get("mean_iterations"),
     }
     return result
+
+
+def energy_residual_abs(run_dir: Path) -> float | None:
+    """Sum over the macro steps of |work on the robot - work as the workpiece saw it| (the signed
+    total cancels between steps); None without the run's iterations.npy (mono, a recording)."""
+    try:
+        its = np.load(run_dir / "iterations.npy", mmap_mode="r") if run_dir.is_dir() else None
+    except (OSError, ValueError):
+        return None
+    if its is None or "work_robot_J" not in (its.dtype.names or ()):
+        return None
+    return float(np.abs(np.asarray(its["work_robot_J"]) - np.asarray(its["work_workpiece_J"])).sum())
 
 
 def split(run: str | Path, reference: str | Path, converged: str | Path) -> dict[str, Any]:
@@ -176,8 +190,11 @@ def markdown(result: dict[str, Any]) -> str:
         "|---|---|",
         f"| mean total error, signed (eq. 2) [m] | {result['mean_total_error_m']:.3e} |",
         f"| mean total error, absolute [m] | {result['mean_total_abs_error_m']:.3e} |",
-        f"| interface energy residual [J] | {result['energy_residual_J']:.3e} |",
+        f"| interface energy residual, signed sum over the steps [J] | {result['energy_residual_J']:.3e} |",
     ]
+    if result.get("energy_residual_abs_J") is not None:
+        lines.append(f"| interface energy residual, sum of per-step absolute values [J] | "
+                     f"{result['energy_residual_abs_J']:.3e} |")
     if result.get("mean_iterations") is not None:
         lines.append(f"| mean iterations per macro step | {result['mean_iterations']:.3f} |")
     if "split" in result:

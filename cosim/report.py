@@ -42,6 +42,7 @@ PAPER: dict[str, Any] = {
         "for some values of h the coupled solver cannot process the entire simulation",
     ),
     "wall_h_s": 1e-4,
+    "wall_span_s": 5.0,  # the paper's timings are of the whole 5 s operation
     "wall_cosim_s": 26.26,
     "wall_mono_s": 13.48,
     "wall_cpu": "Intel Core i9-9900",
@@ -98,6 +99,8 @@ class ReportData:
     problems: list[str] = field(default_factory=list)
     timing_run: tuple[Path, dict[str, Any]] | None = None
     timing_mono: tuple[Path, dict[str, Any]] | None = None
+    converged_dir: Path | None = None  # cosim reference: the total error and the split
+    converged: dict[str, Any] | None = None  # its summary
 
     def schemes(self) -> list[str]:
         return list(dict.fromkeys(c.scheme for c in self.cases))
@@ -159,9 +162,11 @@ def _resolve(sweep_dir: Path, given: str) -> Path:
 
 
 def load(sweep_dir: str | Path, timing_run: str | Path | None = None,
-         timing_mono: str | Path | None = None) -> ReportData:
+         timing_mono: str | Path | None = None, converged: str | Path | None = None) -> ReportData:
     """Read a sweep directory. Raises ReportError when sweep.json is unusable; other problems
-    (a missing run directory, a truncated series) are collected in ``problems``."""
+    (a missing run directory, a truncated series) are collected in ``problems``. ``converged``
+    (default: the sweep's own, if it made one): a cosim reference directory; runs whose metrics
+    lack the error split get it computed here."""
     sd = Path(sweep_dir)
     if not sd.is_dir():
         raise ReportError(f"{sd}: not a directory (expected the --out directory of cosim sweep)")
@@ -196,6 +201,9 @@ def load(sweep_dir: str | Path, timing_run: str | Path | None = None,
                             f"{case.dir}: missing run directory (expected the output of cosim run for {case.label})")
     scheme = str((scenario or {}).get("cosim", {}).get("scheme", "iterative"))
     data = ReportData(sd, sweep, cases, scheme, mono_dir, mono, mono_summary, scenario, problems)
+    given = converged if converged is not None else sweep.get("converged")
+    if given:
+        _load_converged(data, Path(given) if converged is not None else _resolve(sd, str(given)))
     # the series the figures need: the Table 2 run and every run of the default scheme
     wanted = {id(c) for c in data.ok_cases(scheme)}
     t2 = data.table2_case()
@@ -222,6 +230,34 @@ def load(sweep_dir: str | Path, timing_run: str | Path | None = None,
         except ReportError as exc:
             problems.append(str(exc))
     return data
+
+
+def _load_converged(data: ReportData, path: Path) -> None:
+    from cosim import metrics
+
+    try:
+        summ = _read_json(path / "summary.json", "the summary of a cosim reference")
+        if summ.get("kind") != metrics.CONVERGED:
+            raise ReportError(f"{path}: not a converged reference (expected the output of cosim reference)")
+    except ReportError as exc:
+        data.problems.append(str(exc))
+        return
+    data.converged_dir, data.converged = path, summ
+    for case in data.cases:
+        if case.ok and "split" not in (case.metrics or {}):
+            try:
+                case.metrics = metrics.split(case.dir, data.mono_dir, path)
+            except metrics.CompareError as exc:
+                data.problems.append(f"{case.label}: no error split ({exc})")
+
+
+def split_value(c: Case, part: str, key: str, dof: str | None = None) -> float | None:
+    """One number of a run's error split (part: coupling, discretisation, total), None without it."""
+    sp = (c.metrics or {}).get("split")
+    if not sp:
+        return None
+    v = sp[part][key]
+    return float(v[dof] if dof else v)
 
 
 # ------------------------------------------------------------------------------------- numerics
@@ -401,30 +437,45 @@ def _mte_points(cases: list[Case]) -> list[dict[str, Any]]:
     for c in cases:
         m = c.metrics or {}
         out.append({"scheme": c.scheme, "h": c.h, "status": c.status, "reason": c.reason,
-                    "mte": m.get("mean_total_error_m"), "mte_abs": m.get("mean_total_abs_error_m")})
+                    "mte": m.get("mean_total_error_m"), "mte_abs": m.get("mean_total_abs_error_m"),
+                    "total_abs": split_value(c, "total", "mean_total_abs_error_m") if c.ok else None,
+                    "total": split_value(c, "total", "mean_total_error_m") if c.ok else None,
+                    "disc_abs": split_value(c, "discretisation", "mean_total_abs_error_m") if c.ok else None})
     return out
 
 
-def fig_mte(points: list[dict[str, Any]], paper: dict[str, Any] = PAPER) -> Figure:
-    """Fig. 12: mean total error (eq. 2) against h, one line per scheme; failed and diverged runs marked."""
+def fig_mte(points: list[dict[str, Any]], paper: dict[str, Any] = PAPER, ref_error: float | None = None) -> Figure:
+    """Fig. 12: mean total error (eq. 2, absolute variant) against h, per scheme: the total error
+    (against the converged reference, solid) and the coupling error (against mono at the same micro
+    step, dashed); the converged reference's own error as a band; failed and diverged runs marked.
+    Without a converged reference: the coupling error, signed (solid) and absolute (dashed)."""
     fig, axes = _figure(1, 4.8)
     ax = axes[0]
     schemes = list(dict.fromkeys(p["scheme"] for p in points))
-    finite = [abs(p[k]) for p in points for k in ("mte", "mte_abs")
-              if p["status"] == "ok" and p[k] is not None and math.isfinite(p[k]) and p[k] != 0]
+    split = any(p.get("total_abs") is not None for p in points)
+    keys = ("total_abs", "mte_abs") if split else ("mte", "mte_abs")
+    finite = [abs(p[k]) for p in points for k in keys
+              if p["status"] == "ok" and p.get(k) is not None and math.isfinite(p[k]) and p[k] != 0]
     finite += list(paper["fig12_points_m"].values())
     top = max(finite) * 30 if finite else 1.0
     for scheme in schemes:
         color: Any = SCHEME_COLORS.get(scheme)
         ok = sorted((p for p in points if p["scheme"] == scheme and p["status"] == "ok"), key=lambda p: p["h"])
         h = np.array([p["h"] for p in ok])
+        coupling = np.array([p["mte_abs"] for p in ok], dtype=float)
+        if split:
+            total = np.array([p["total_abs"] for p in ok], dtype=float)
+            (line,) = ax.loglog(h, total, "o-", color=color, lw=1.5, label=f"{scheme}: total (against the converged "
+                                                                            "reference)")
+            ax.loglog(h, coupling, "s--", color=line.get_color(), lw=1.0, ms=4, mfc="white",
+                      label=f"{scheme}: coupling (against mono at the same micro step)")
+            continue
         signed = np.array([p["mte"] for p in ok], dtype=float)
-        absv = np.array([p["mte_abs"] for p in ok], dtype=float)
         (line,) = ax.loglog(h, np.abs(signed), "-", color=color, lw=1.5, label=f"{scheme}: |eq. 2| (signed sum)")
         color = line.get_color()
         ax.loglog(h[signed > 0], signed[signed > 0], "o", color=color)
         ax.loglog(h[signed <= 0], np.abs(signed[signed <= 0]), "o", mfc="white", color=color)
-        ax.loglog(h, absv, "--", color=color, lw=1.0, label=f"{scheme}: mean total |error| (absolute variant)")
+        ax.loglog(h, coupling, "--", color=color, lw=1.0, label=f"{scheme}: mean total |error| (absolute variant)")
     bad = [p for p in points if p["status"] != "ok"]
     if bad:
         ys = [abs(p["mte"]) if p["mte"] is not None and math.isfinite(p["mte"]) and abs(p["mte"]) < top else top
@@ -434,13 +485,22 @@ def fig_mte(points: list[dict[str, Any]], paper: dict[str, Any] = PAPER) -> Figu
         for p, y in zip(bad, ys, strict=True):
             ax.annotate(f"{p['scheme']} {p['status']}", (p["h"], y), fontsize=7, color="red",
                         textcoords="offset points", xytext=(4, -10))
+    disc = [p["disc_abs"] for p in points if p.get("disc_abs") is not None]
+    if disc:
+        ax.axhline(disc[0], color="0.4", lw=0.8, ls=":", label=f"discretisation error of mono at the micro step: "
+                                                               f"{disc[0]:.1e} m")
+    if ref_error is not None and ref_error > 0:
+        low = min([v for v in finite if v > 0] + [ref_error]) / 3
+        ax.axhspan(low, ref_error, color="tab:purple", alpha=0.15, zorder=0,
+                   label=f"the converged reference's own error ({ref_error:.1e} m): total errors below are not resolved")
     for h, v in paper["fig12_points_m"].items():
         ax.loglog([h], [v], "*", color="black", ms=12, label=f"paper, Table 2 (h = {h:g} s): {v:.1e} m")
     ax.axvspan(min([p["h"] for p in points] + [1e-5]) / 1.5, 1e-4, color="0.9", zorder=0,
                label="paper: error 'does not evolve substantially' here")
-    ax.plot([], [], "o", color="0.3", label="filled: eq. 2 > 0, open: eq. 2 < 0")
+    if not split:
+        ax.plot([], [], "o", color="0.3", label="filled: eq. 2 > 0, open: eq. 2 < 0")
     ax.set_xlabel("macro step h [s]")
-    ax.set_ylabel("mean total error, eq. 2 [m]")
+    ax.set_ylabel("mean total error, eq. 2 absolute variant [m]" if split else "mean total error, eq. 2 [m]")
     ax.set_title("Fig. 12: displacement mean total error against the macro step")
     ax.legend(loc="best", fontsize=7)
     ax.grid(alpha=0.3, which="both")
@@ -490,7 +550,8 @@ def figures(data: ReportData) -> dict[str, Figure]:
             except ReportError as exc:
                 data.problems.append(f"{stem}: {exc}")
                 break
-    out["fig12_mte_vs_h"] = fig_mte(_mte_points(data.cases))
+    own = (data.converged or {}).get("estimated_error", {}).get("mean_total_abs_error_m")
+    out["fig12_mte_vs_h"] = fig_mte(_mte_points(data.cases), ref_error=own)
     out["iterations_energy"] = fig_iterations_energy(data.cases)
     return out
 
@@ -538,9 +599,38 @@ def _below_1e4(data: ReportData) -> str:
             ", ".join(f"{_e(v)} m at {c.h:g} s" for v, c in zip(vals, ok, strict=True)) + ". ")
 
 
+def _total_findings(data: ReportData) -> list[str]:
+    """What the total error (against the converged reference) does with h, per scheme."""
+    out = []
+    disc = None
+    for scheme in data.schemes():
+        ok = [c for c in data.ok_cases(scheme) if split_value(c, "total", "mean_total_abs_error_m") is not None]
+        if len(ok) < 2:
+            continue
+        tot = [split_value(c, "total", "mean_total_abs_error_m") or 0.0 for c in ok]
+        disc = split_value(ok[0], "discretisation", "mean_total_abs_error_m")
+        low = [v for v, c in zip(tot, ok, strict=True) if c.h <= 1e-4 * (1 + 1e-9)]
+        text = (f"Total error of {scheme} (eq. 2 absolute, against the converged reference): " +
+                ", ".join(f"{_e(v)} m at {c.h:g} s" for v, c in zip(tot, ok, strict=True)) + ".")
+        if len(low) >= 2:
+            text += (f" Up to h = 1e-4 s it stays within a factor {max(low) / min(low):.3g} (the paper: 'does not "
+                     "evolve substantially' below 1e-4 s)")
+            text += (f", at the discretisation error of the mono at the micro step ({_e(disc)} m), which dominates "
+                     "it there." if disc else ".")
+        signed = [split_value(c, "total", "mean_total_error_m") or 0.0 for c in ok if c.h >= 1e-3 * (1 - 1e-9)]
+        if len(signed) >= 3:
+            flips = sum(1 for a, b in zip(signed, signed[1:], strict=False) if (a > 0) != (b > 0))
+            falls = sum(1 for a, b in zip(signed, signed[1:], strict=False) if abs(b) < abs(a))
+            text += (f" From 1e-3 s up the signed eq. 2 is {', '.join(_e(v) for v in signed)} m: "
+                     + ("erratic (it changes sign or falls as h grows), as the paper says." if flips or falls else
+                        "still rising."))
+        out.append(text)
+    return out
+
+
 def findings(data: ReportData) -> list[str]:
     """The statements the report makes about Fig. 12, each computed from the runs."""
-    out: list[str] = []
+    out: list[str] = list(_total_findings(data))
     s = data.default_scheme
     c5, c4, c3 = _near(data, s, 1e-5), _near(data, s, 1e-4), _near(data, s, 1e-3)
     paper_floor = PAPER["table2_m"]["mte"]
@@ -548,7 +638,8 @@ def findings(data: ReportData) -> list[str]:
     if c5 and c4:
         d = abs(_mte(c4) - _mte(c5))
         rel = d / abs(_mte(c5)) if _mte(c5) != 0 else float("inf")
-        text = (f"Default scheme ({s}): from h = 1e-5 to 1e-4 s the mean total error (eq. 2) goes from {_e(_mte(c5))} "
+        text = (f"Coupling error only (against mono at the same micro step), default scheme ({s}): from h = 1e-5 to "
+                f"1e-4 s the mean total error (eq. 2) goes from {_e(_mte(c5))} "
                 f"to {_e(_mte(c4))} m, a change of {_e(d)} m ({rel * 100:.3g} % of its value at 1e-5 s; "
                 f"{d / paper_floor * 100:.2g} % of the paper's 7.9e-7 m")
         if peak_q1:
@@ -599,21 +690,31 @@ def departures(data: ReportData) -> list[str]:
     if t2 is not None and t2.metrics:
         ours = _mte(t2)
         r = t2.metrics["rmse_m"]
-        out.append(
-            f"Level at the paper's h = 1e-5 s: our mean total error is {_e(ours)} m ({t2.label}) against the paper's "
-            f"{paper['mte']:.1e} m, {abs(ours) / paper['mte']:.1e} times theirs. In our code the monolithic reference and "
-            "the co-simulation share the integrator (Newmark average acceleration) and the micro step, so at h = micro "
-            "step a converged co-simulation differs from the reference only by the coupling tolerance. "
-            + _below_1e4(data) + "The paper's curve is flat there at 7.9e-7 m, so "
-            "its floor comes from something other than the exchange interval. Its co-simulation "
-            "(Easydyn + Dystamill) and its monolithic model are different programs, and the paper deactivates the "
-            "tool spring/damper out of the cut (sec. 4), which we do not need to (the force vanishes with the "
-            "geometry). We cannot check from the paper's text which of these sets its floor.")
+        total = split_value(t2, "total", "mean_total_error_m")
+        if total is not None:
+            tabs = split_value(t2, "total", "mean_total_abs_error_m") or 0.0
+            out.append(
+                f"Level at the paper's h = 1e-5 s: our total error (against the converged reference) is {_e(total)} m "
+                f"signed, {_e(tabs)} m absolute ({t2.label}), against the paper's {paper['mte']:.1e} m: "
+                f"{paper['mte'] / max(tabs, 1e-300):.3g} times lower (absolute variant). Of it, the coupling error is "
+                f"{_e(_mte_abs(t2))} m and the discretisation error of our mono at the micro step "
+                f"{_e(split_value(t2, 'discretisation', 'mean_total_abs_error_m'))} m. The paper's co-simulation "
+                "(Easydyn + Dystamill) and its monolithic model are different programs, and it deactivates the tool "
+                "spring/damper out of the cut (sec. 4), which we do not need to (the force vanishes with the geometry); "
+                "which of these sets its 7.9e-7 m floor its text does not let us check.")
+        else:
+            out.append(
+                f"Level at the paper's h = 1e-5 s: our coupling error (against mono at the same micro step) is "
+                f"{_e(ours)} m ({t2.label}) against the paper's {paper['mte']:.1e} m; at h = micro step it is the "
+                "iteration tolerance by construction, so this is not a like-for-like comparison: `cosim reference` "
+                "gives the total error. " + _below_1e4(data))
         ratio_p = paper["q7_m"] / paper["q1_m"]
         ratio_o = r["q7_m"] / r["q1_m"] if r["q1_m"] > 0 else float("inf")
         c3 = _near(data, data.default_scheme, 1e-3)
+        t7, t1 = split_value(t2, "total", "rmse_m", "q7_m"), split_value(t2, "total", "rmse_m", "q1_m")
         text = (f"Which body carries the error: in the paper RMSE_7 / RMSE_1 (workpiece x over robot x) = {ratio_p:.3g}; "
-                f"ours = {ratio_o:.3g} at {t2.label}")
+                + (f"ours = {t7 / t1:.3g} with the total error (RMSE_7 {_e(t7)}, RMSE_1 {_e(t1)} m), "
+                   if t7 is not None and t1 else "") + f"{ratio_o:.3g} with the coupling error at {t2.label}")
         if c3 and c3.metrics and c3.metrics["rmse_m"]["q1_m"] > 0:
             text += f", {c3.metrics['rmse_m']['q7_m'] / c3.metrics['rmse_m']['q1_m']:.3g} at {c3.label}"
         out.append(text + ".")
@@ -650,6 +751,10 @@ def departures(data: ReportData) -> list[str]:
             "error grows fastest between 1e-4 and 1e-3 s" + {True: " and why, above, it depends erratically on h",
                                                             False: "", None: ""}[_erratic(data)] +
             "; we have not isolated it by a separate experiment.")
+        out.append(sampling_note(data.scenario, ts))
+        ee = _entry_exit(data, t2) if t2 is not None else None
+        if ee:
+            out.append(ee)
         out.append(
             "Choices the paper leaves open that move our curve (docs/model.md, scenarios/paper.toml): tool mass "
             f"{ts['tool_mass_kg']:g} kg (sets the tool mode above; the paper gives no mass), damping ratios robot "
@@ -661,31 +766,111 @@ def departures(data: ReportData) -> list[str]:
     return out
 
 
+SAMPLING_NEAR = 0.1  # a harmonic of the sampling pattern within 10 % of a mode is warned about
+
+
+def sampling_note(sc: dict[str, Any], ts: dict[str, float]) -> str:
+    """Samples per revolution at the micro step, the repeat frequency of where the samples fall on
+    the tooth path, and a warning when one of its first four harmonics lies near a structural mode."""
+    from cosim.reference import sampling
+    from cosim.scenario import Scenario
+
+    info = sampling(Scenario(sc), float(sc["scenario"]["micro_step_s"]))
+    text = (f"Sampling: the micro step {info['micro_step_s']:g} s gives {info['samples_per_revolution']:.6g} samples "
+            f"per spindle revolution ({info['samples_per_tooth_period']:.6g} per mean tooth period)")
+    f = info["pattern_repeat_hz"]
+    if not f:
+        return text + ", a whole number: the samples fall at the same tooth angles every revolution."
+    text += (f"; where they fall on the tooth path repeats every {info['pattern_repeat_revolutions']} revolutions "
+             f"({f:.4g} Hz)")
+    modes = {"workpiece": ts["workpiece_mode_Hz"], "tool": ts["tool_mode_Hz"], "robot x": ts["robot_mode_Hz"]}
+    near = [(k * f, name, fm) for k in range(1, 5) for name, fm in modes.items() if abs(k * f - fm) <= SAMPLING_NEAR * fm]
+    if near:
+        hf, name, fm = near[0]
+        text += (f". WARNING: its harmonic at {hf:.4g} Hz lies within {SAMPLING_NEAR * 100:.0f} % of the {name} mode "
+                 f"({fm:.4g} Hz), which the sampling pattern can excite: the mono's error in that body may be a beat. "
+                 f"A micro step with whole samples per revolution avoids it, e.g. scenario.micro_step_s = "
+                 f"{60.0 / (sc['cutting']['spindle_speed_rpm'] * round(info['samples_per_revolution'])):.6g} s "
+                 f"({round(info['samples_per_revolution'])} per revolution)")
+    return text + "."
+
+
+def _entry_exit(data: ReportData, t2: Case) -> str | None:
+    """Total error of the Table 2 run around the tool's entry and exit, per body (the paper: larger
+    at exit, especially for the workpiece)."""
+    if data.converged_dir is None or t2.series is None or data.mono is None:
+        return None
+    ent = engagement(data.mono)
+    if ent is None:
+        return None
+    try:
+        conv = read_series(data.converged_dir)
+    except ReportError as exc:
+        data.problems.append(str(exc))
+        return None
+    window = 0.05
+    parts = []
+    for q in ("q1_m", "q2_m", "q7_m", "q8_m"):
+        t, e = error(t2.series, conv, q)
+        at = [float(np.abs(e[(t >= x - window) & (t <= x + window)]).max(initial=0.0)) for x in ent]
+        parts.append(f"{q[:-2]} {_e(at[0])} / {_e(at[1])} m")
+    return (f"Entry against exit ({t2.label}, max |total error| within {window * 1e3:.0f} ms of the entry at "
+            f"{ent[0]:.3f} s / of the exit at {ent[1]:.3f} s): " + ", ".join(parts) +
+            ". The paper finds the errors larger at the exit, especially for the workpiece.")
+
+
 def _table2(data: ReportData) -> list[str]:
     t2 = data.table2_case()
     lines = ["## Table 2: RMSE and mean total error", ""]
     if t2 is None:
         return lines + ["No run of the sweep completed: nothing to compare.", ""]
     others = [c for c in (data.case(s, t2.h) for s in data.schemes() if s != t2.scheme) if c is not None and c.ok]
-    head = f"| indicator [m] | paper (h = {PAPER['table2_h_s']:g} s) | ours, {t2.label} | ours / paper |"
-    sep = "|---|---|---|---|"
+    has_split = split_value(t2, "total", "mean_total_error_m") is not None
+    head = f"| indicator [m] | paper (h = {PAPER['table2_h_s']:g} s) |"
+    sep = "|---|---|"
+    if has_split:
+        head += (f" ours, total error, {t2.label} (against the converged reference) | ours, coupling error (against "
+                 f"mono at the same micro step) | discretisation error of that mono |")
+        sep += "---|---|---|"
+    else:
+        head += f" ours, coupling error, {t2.label} (against mono at the same micro step) |"
+        sep += "---|"
     for c in others:
-        head += f" ours, {c.label} |"
+        head += f" ours, {'total' if has_split else 'coupling'}, {c.label} |"
         sep += "---|"
     lines += [head, sep]
-    for key, name in TABLE2_ROWS:
-        def val(c: Case, k: str = key) -> float:
+    rows = TABLE2_ROWS + (("mte_abs", "mean total error, absolute variant"),)
+    for key, name in rows:
+        def val(c: Case, part: str, k: str = key) -> float | None:
+            if part != "coupling":
+                if k in ("mte", "mte_abs"):
+                    return split_value(c, part, "mean_total_error_m" if k == "mte" else "mean_total_abs_error_m")
+                return split_value(c, part, "rmse_m", k)
             m = c.metrics or {}
-            return float(m["mean_total_error_m"]) if k == "mte" else float(m["rmse_m"][k])
-        v = val(t2)
-        row = f"| {name} | {PAPER['table2_m'][key]:.1e} | {_e(v)} | {abs(v) / PAPER['table2_m'][key]:.1e} |"
+            return float(m["mean_total_error_m" if k == "mte" else "mean_total_abs_error_m"]) if k in ("mte", "mte_abs") \
+                else float(m["rmse_m"][k])
+        paper = PAPER["table2_m"].get(key)
+        row = f"| {name} | {'-' if paper is None else f'{paper:.1e}'} |"
+        parts = ("total", "coupling", "discretisation") if has_split else ("coupling",)
+        row += "".join(f" {_e(val(t2, part))} |" for part in parts)
         for c in others:
-            row += f" {_e(val(c))} |"
+            row += f" {_e(val(c, parts[0]))} |"
         lines.append(row)
     m = t2.metrics or {}
-    lines += ["", f"Mean total error, absolute variant (sum of |ε| over the dofs and instants, / N_inc): "
-              f"{_e(m.get('mean_total_abs_error_m'))} m ({t2.label}). The paper's h = 1e-5 s is Table 1's; "
-              f"N_inc = {m.get('n_inc')} instants.", ""]
+    lines += ["", f"N_inc = {m.get('n_inc')} instants; the paper's h = 1e-5 s is Table 1's. The paper's errors are "
+              "against its monolithic model, a different program from its co-simulation, so they include what we call "
+              "discretisation error: our total error is the like-for-like comparison."]
+    if has_split and data.converged:
+        own = data.converged.get("estimated_error", {})
+        lines += ["", f"The converged reference (`{data.converged_dir}`, {data.converged.get('method', '')}) is itself "
+                  f"uncertain by about: RMSE q1 {_e(own.get('rmse_m', {}).get('q1_m'))}, q7 "
+                  f"{_e(own.get('rmse_m', {}).get('q7_m'))} m, eq. 2 absolute "
+                  f"{_e(own.get('mean_total_abs_error_m'))} m; errors below that are not resolved."]
+    elif not has_split:
+        lines += ["", "No converged reference in this sweep (cosim sweep --no-converged): only the coupling error is "
+                  "shown, which is not what the paper's numbers measure; `cosim report DIR --converged REF` adds the "
+                  "split."]
+    lines += [""]
     if not math.isclose(t2.h, PAPER["table2_h_s"], rel_tol=1e-9):
         lines += [f"Note: the sweep has no completed run of {data.default_scheme} at h = 1e-5 s; the smallest h that "
                   "ran is used.", ""]
@@ -694,15 +879,27 @@ def _table2(data: ReportData) -> list[str]:
 
 def _fig12_table(data: ReportData) -> list[str]:
     lines = ["## Fig. 12 data: mean total error against h", "",
-             "| scheme | h [s] | status | eq. 2, signed [m] | absolute variant [m] | RMSE q1 [m] | RMSE q7 [m] | "
-             "max abs error q1 [m] | reason |", "|---|---|---|---|---|---|---|---|---|"]
+             "Total: against the converged reference; coupling: against mono at the same micro step (- without a "
+             "converged reference).", "",
+             "| scheme | h [s] | status | total, eq. 2 absolute [m] | total, eq. 2 signed [m] | coupling, eq. 2 absolute "
+             "[m] | coupling, eq. 2 signed [m] | total RMSE q1 [m] | total RMSE q7 [m] | coupling RMSE q1 [m] | "
+             "coupling RMSE q7 [m] | reason |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in sorted(data.cases, key=lambda c: (data.schemes().index(c.scheme), c.h)):
         m = c.metrics or {}
-        r, mx = m.get("rmse_m", {}), m.get("max_abs_error_m", {})
+        r = m.get("rmse_m", {})
         status = c.status if c.ok else f"**{c.status.upper()}**"
-        lines.append(f"| {c.scheme} | {c.h:g} | {status} | {_e(m.get('mean_total_error_m'))} | "
-                     f"{_e(m.get('mean_total_abs_error_m'))} | {_e(r.get('q1_m'))} | {_e(r.get('q7_m'))} | "
-                     f"{_e(mx.get('q1_m'))} | {(c.reason or '').replace('|', '/')} |")
+        lines.append(f"| {c.scheme} | {c.h:g} | {status} | {_e(split_value(c, 'total', 'mean_total_abs_error_m'))} | "
+                     f"{_e(split_value(c, 'total', 'mean_total_error_m'))} | {_e(m.get('mean_total_abs_error_m'))} | "
+                     f"{_e(m.get('mean_total_error_m'))} | {_e(split_value(c, 'total', 'rmse_m', 'q1_m'))} | "
+                     f"{_e(split_value(c, 'total', 'rmse_m', 'q7_m'))} | {_e(r.get('q1_m'))} | {_e(r.get('q7_m'))} | "
+                     f"{(c.reason or '').replace('|', '/')} |")
+    if data.converged:
+        own = data.converged.get("estimated_error", {}).get("mean_total_abs_error_m")
+        disc = [v for v in (split_value(c, "discretisation", "mean_total_abs_error_m") for c in data.cases if c.ok)
+                if v is not None]
+        lines += ["", f"Discretisation error of the mono at the micro step (eq. 2 absolute): "
+                  f"{_e(disc[0] if disc else None)} m, the floor of every total error; the converged reference's own "
+                  f"error: {_e(own)} m."]
     lines += ["", "Paper: " + "; ".join(PAPER["fig12_text"]) + " (sec. 4). Its only number on the curve is Table 2's "
               "7.9e-7 m at h = 1e-5 s; the figure's other values are not given in the text.", ""]
     return lines
@@ -736,9 +933,19 @@ def _wall_times(data: ReportData) -> list[str]:
                      float(ms["wall_time_s"]) if "wall_time_s" in ms else None,
                      f"`{data.mono_dir}` (the sweep's reference; ran alone, before the cases)", PAPER["wall_mono_s"]))
     compute = [summ.get("compute_s") for summ in ((data.timing_mono or (None, data.mono_summary or {}))[1],)]
-    lines += ["| run | ours [s] | from | paper [s] |", "|---|---|---|---|"]
-    for name, ours, src, paper in rows:
-        lines.append(f"| {name} | {'-' if ours is None else f'{ours:.2f}'} | {src} | {paper:.2f} |")
+    c4 = data.case(s, 1e-4)
+    run_summary = data.timing_run[1] if data.timing_run else (c4.summary if c4 else None) or {}
+    mono_summary = data.timing_mono[1] if data.timing_mono else data.mono_summary or {}
+    spans = [run_summary.get("duration_s"), mono_summary.get("duration_s")]
+    lines += [f"| run | ours [s] | simulated [s] | ours per simulated second [s/s] | from | paper [s], "
+              f"{PAPER['wall_span_s']:g} s simulated | paper per simulated second [s/s] |", "|---|---|---|---|---|---|---|"]
+    for (name, ours, src, paper), span in zip(rows, spans, strict=True):
+        per = f"{ours / float(span):.3g}" if ours is not None and span else "-"
+        lines.append(f"| {name} | {'-' if ours is None else f'{ours:.2f}'} | {'-' if span is None else f'{float(span):g}'} "
+                     f"| {per} | {src} | {paper:.2f} | {paper / PAPER['wall_span_s']:.3g} |")
+    if any(span is not None and not math.isclose(float(span), PAPER["wall_span_s"]) for span in spans):
+        lines += ["", f"Our simulated span differs from the paper's {PAPER['wall_span_s']:g} s: compare the per-second "
+                  "columns, not the totals."]
     if compute[0] is not None:
         lines += ["", f"The monolithic run's stepping alone (compute_s in its summary.json): {float(compute[0]):.2f} s."]
     co, mo = rows[0][1], rows[1][1]
@@ -765,10 +972,40 @@ def _wall_times(data: ReportData) -> list[str]:
     return lines + [""]
 
 
+def _rank_correlation(x: list[float], y: list[float]) -> float | None:
+    """Spearman's rho (no ties expected in these sweeps)."""
+    if len(x) < 3:
+        return None
+    rx, ry = (np.argsort(np.argsort(np.asarray(v))).astype(float) for v in (x, y))
+    rx -= rx.mean()
+    ry -= ry.mean()
+    den = math.sqrt(float((rx * rx).sum() * (ry * ry).sum()))
+    return float((rx * ry).sum() / den) if den else None
+
+
+def _energy_tracking(data: ReportData) -> list[str]:
+    """Over which range of h the absolute energy residual ranks the runs as the coupling error does."""
+    out = []
+    for scheme in data.schemes():
+        ok = [c for c in data.ok_cases(scheme) if (c.metrics or {}).get("energy_residual_abs_J") is not None]
+        parts = []
+        for top in (2e-4, 1e-3, float("inf")):
+            sel = [c for c in ok if c.h <= top * (1 + 1e-9)]
+            rho = _rank_correlation([float((c.metrics or {})["energy_residual_abs_J"]) for c in sel],
+                                    [_mte_abs(c) for c in sel])
+            if rho is not None:
+                parts.append(f"rho = {rho:.2f} over h = {sel[0].h:g}-{sel[-1].h:g} s ({len(sel)} runs)")
+        if parts:
+            out.append(f"- {scheme}: rank correlation of the absolute energy residual with the coupling error (eq. 2 "
+                       "absolute): " + "; ".join(dict.fromkeys(parts)) + ".")
+    return out + ([""] if out else [])
+
+
 def _iterations_energy(data: ReportData) -> list[str]:
     lines = ["## Iterations per step and energy residual", "",
              "| scheme | h [s] | mean iterations per step | max iterations | steps not converged | "
-             "interface energy residual [J] | wall time [s] (in parallel) |", "|---|---|---|---|---|---|---|"]
+             "interface energy residual, signed sum [J] | sum of per-step absolute values [J] | wall time [s] (in "
+             "parallel) |", "|---|---|---|---|---|---|---|---|"]
     for c in sorted(data.cases, key=lambda c: (data.schemes().index(c.scheme), c.h)):
         su, m = c.summary or {}, c.metrics or {}
         it = m.get("mean_iterations", su.get("mean_iterations"))
@@ -779,10 +1016,13 @@ def _iterations_energy(data: ReportData) -> list[str]:
         elif it is not None:
             it = f"{float(it):.3f}"
         lines.append(f"| {c.scheme} | {c.h:g} | {'-' if it is None else it} | {su.get('max_iterations', '-')} | "
-                     f"{su.get('not_converged_steps', '-')} | {_e(en)} | {'-' if wt is None else f'{wt:.2f}'} |")
+                     f"{su.get('not_converged_steps', '-')} | {_e(en)} | {_e(m.get('energy_residual_abs_J'))} | "
+                     f"{'-' if wt is None else f'{wt:.2f}'} |")
     lines += ["", "Energy residual: over the run, the work of the coupling force on the robot minus the work of the "
               "coupling force along the robot's motion as the workpiece side saw it (zero for a monolithic run; the "
-              "paper does not use it, sec. 4).", ""]
+              "paper does not use it, sec. 4). The signed sum cancels between steps; the sum of the per-step absolute "
+              "values is the one to read.", ""]
+    lines += _energy_tracking(data)
     for scheme in data.schemes():
         ok = data.ok_cases(scheme)
         if ok:
@@ -806,7 +1046,9 @@ CAPTIONS = {
     "fig09_error_workpiece_y": "Fig. 9: eq. 1 error of the workpiece y displacement (q8).",
     "fig10_error_robot_x": "Fig. 10: eq. 1 error of the robot x deflection (q1).",
     "fig11_error_robot_y": "Fig. 11: eq. 1 error of the robot y deflection (q2).",
-    "fig12_mte_vs_h": "Fig. 12: mean total error (eq. 2) against h; solid |signed sum|, dashed absolute variant; red "
+    "fig12_mte_vs_h": "Fig. 12: mean total error (eq. 2, absolute variant) against h; solid: total error (against the "
+                      "converged reference), dashed: coupling error (against mono at the same micro step), dotted: the "
+                      "discretisation error of that mono, band: below the converged reference's own error; red "
                       "crosses: failed or diverged runs; star: the paper's Table 2 value.",
     "iterations_energy": "Mean iterations per macro step and |interface energy residual| against h, per scheme.",
 }
@@ -850,11 +1092,12 @@ class ReportResult:
 
 
 def write_report(sweep_dir: str | Path, out_dir: str | Path | None = None, timing_run: str | Path | None = None,
-                 timing_mono: str | Path | None = None, dpi: int = 110) -> ReportResult:
+                 timing_mono: str | Path | None = None, dpi: int = 110,
+                 converged: str | Path | None = None) -> ReportResult:
     """Write ``OUT/report.md`` and ``OUT/figures/*.png`` (OUT defaults to the sweep directory).
     Raises ReportError when sweep.json is unusable; other problems are returned (and listed in
     the report) after everything that could be written has been."""
-    data = load(sweep_dir, timing_run, timing_mono)
+    data = load(sweep_dir, timing_run, timing_mono, converged)
     out = Path(out_dir) if out_dir is not None else Path(sweep_dir)
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
