@@ -58,6 +58,9 @@ def test_every_figure_and_table_of_the_report(swept: Path) -> None:
     # Table 2 with the paper's column beside ours
     table2 = text.split("## Table 2")[1].split("##")[0]
     assert "| paper (h = 1e-05 s) |" in table2
+    # like for like: our total error (against the converged reference) beside the paper's, the coupling error
+    # in a column of its own, no ratio mixing the two
+    assert "total error" in table2 and "coupling error" in table2 and "ours / paper" not in table2
     for name, paper in (("RMSE_1", "8.7e-10"), ("RMSE_2", "2.3e-09"), ("RMSE_7", "1.6e-06"), ("RMSE_8", "7.2e-07"),
                         ("mean total error", "7.9e-07")):
         row = next(line for line in table2.splitlines() if line.startswith(f"| {name}"))
@@ -104,6 +107,8 @@ def test_figures_have_titles_units_and_legends(swept: Path) -> None:
     # Fig. 12 marks the failed run with its own legend entry
     texts = [t.get_text() for t in figs["fig12_mte_vs_h"].axes[0].get_legend().get_texts()]
     assert any("failed" in t for t in texts) and any("paper" in t for t in texts)
+    assert any("total" in t for t in texts) and any("coupling" in t for t in texts)
+    assert any("reference's own error" in t for t in texts)
 
 
 def test_fig12_physics_claims(swept: Path) -> None:
