@@ -31,7 +31,9 @@ from bench_transport import codec_cost, distributed, zenoh_rtt  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
 SHORT = ROOT / "scenarios" / "short.toml"
-PAPER_COSIM_S, PAPER_MONO_S = 26.26, 13.48  # Dantinne et al., 5 s at h = 1e-4 s, Intel i9-9900
+# Dantinne et al., 5 s simulated, Intel i9-9900: the co-simulation at h = 1e-4 s; the step of the monolithic
+# model is not stated in the paper (the report says the same)
+PAPER_COSIM_S, PAPER_MONO_S = 26.26, 13.48
 
 
 def mono(quick: bool) -> dict[str, float]:
@@ -251,8 +253,8 @@ def table(res: dict) -> str:
               f"- Zenoh round trip, two Python processes on loopback: median {rtt['median_us']:.0f} us, "
               f"p99 {rtt['p99_us']:.0f} us; codec encode + decode of an output message {res['codec_us']:.1f} us",
               f"- `cosim mono` paper scenario, {m['duration_s']:g} s at 1e-5 s: {m['plain_stepping_s']:.2f} s stepping, "
-              f"{m['plain_process_s']:.2f} s process (paper: {PAPER_MONO_S} s at 1e-4 s on an i9-9900); with its "
-              f"MCAP ({m['mcap_mb']:.0f} MB) {m['recorded_process_s']:.2f} s process", "",
+              f"{m['plain_process_s']:.2f} s process (paper: {PAPER_MONO_S} s for 5 s, step not stated, on an i9-9900); "
+              f"with its MCAP ({m['mcap_mb']:.0f} MB) {m['recorded_process_s']:.2f} s process", "",
               "| scheme | h [s] | scenario, simulated [s] | in-process [us/step] | in-process, whole run [s] | "
               "distributed [us/step] | distributed, stepping [s] | iterations/step |",
               "|---|---|---|---|---|---|---|---|"]
@@ -260,7 +262,8 @@ def table(res: dict) -> str:
         lines.append(f"| {ip['scheme']} | {ip['h']:g} | {ip['scenario']}, {ip['duration_s']:g} | {ip['per_step_us']:.0f} | "
                      f"{ip['wall_s']:.2f} | {d['per_step_us']:.0f} | {d['stepping_s']:.1f} | "
                      f"{d['mean_iterations']:.2f} |")
-    lines += ["", f"Paper, 5 s at h = 1e-4 s on an i9-9900: co-simulation {PAPER_COSIM_S} s, monolithic {PAPER_MONO_S} s.",
+    lines += ["", f"Paper, 5 s simulated on an i9-9900: co-simulation at h = 1e-4 s {PAPER_COSIM_S} s, monolithic "
+              f"{PAPER_MONO_S} s (its step not stated).",
               "", f"Observer overheads: short scenario, h = 1e-4 s, three processes, {repeats} "
               "interleaved runs of each kind, median (min) per macro step:", "",
               "| scheme | plain [us/step] | MCAP recorded [us/step] | recorded + Rerun view (save) [us/step] | "

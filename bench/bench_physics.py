@@ -43,7 +43,8 @@ FORCES_BLOCK = 65536  # samples per RigidCut.advance call, as in `cosim forces`
 GNU_TIME = Path("/usr/bin/time")
 MB = 1e6
 
-# Reference figures. Paper: Dantinne et al., monolithic model, 5 s simulated at a 1e-4 s step on an i9-9900.
+# Reference figures. Paper: Dantinne et al., monolithic model, 5 s simulated on an i9-9900 (its step is not stated;
+# the co-simulation beside it ran at h = 1e-4 s).
 PAPER_MONO_S = 13.48
 PAPER_STEP_S = 1e-4
 PAPER_DURATION_S = 5.0
@@ -250,10 +251,10 @@ def table(res: dict) -> str:
         (f"mono warm, process wall, min / median of {REPEATS}", f"{wp['min']:.2f} / {wp['median']:.2f} s",
          f"issue: <= {TARGET_MONO_S:g} s", _ok(wp["median"], TARGET_MONO_S)),
         (f"mono warm, in-run stepping, min / median of {REPEATS}", f"{ws['min']:.2f} / {ws['median']:.2f} s",
-         f"issue: <= {TARGET_MONO_S:g} s; paper: {PAPER_MONO_S} s ({PAPER_DURATION_S:g} s at 1e-4 s step, "
+         f"issue: <= {TARGET_MONO_S:g} s; paper: {PAPER_MONO_S} s ({PAPER_DURATION_S:g} s, step not stated, "
          "i9-9900)", _ok(ws["median"], TARGET_MONO_S)),
         (f"mono warm throughput ({m['steps']:,} steps of {m['micro_step_s']:g} s)", f"{rate:,.0f} steps/s",
-         f"paper: {paper_rate:,.0f} steps/s", "-"),
+         f"paper: {paper_rate:,.0f} steps/s if its step was {PAPER_STEP_S:g} s", "-"),
         (f"forces {rev} rev ({fc['samples']:,} samples) warm, process wall, min / median",
          f"{fc['process_wall_s']['min']:.2f} / {fc['process_wall_s']['median']:.2f} s",
          f"issue: <= {TARGET_FORCES_S:g} s", _ok(fc["process_wall_s"]["median"], TARGET_FORCES_S)),

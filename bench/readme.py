@@ -1,13 +1,14 @@
 """Regenerate the README's results and performance blocks from their sources, so that no number in
 them is typed by hand:
 
-    cosim sweep scenarios/paper.toml --h 1e-5,2e-5,5e-5,1e-4,2e-4,5e-4,1e-3,2e-3 \\
-        --scheme jacobi,gauss-seidel,iterative --out runs/sweep-paper
+    cosim sweep scenarios/paper.toml --scheme jacobi,gauss-seidel,iterative --out runs/sweep-paper
+        (h = 1e-5 .. 1e-2 s, and the converged reference in runs/sweep-paper/converged)
     cosim launch scenarios/paper.toml --out runs/launch-h1e-4 --set cosim.macro_step_s=1e-4 --no-record
     cosim mono scenarios/paper.toml --out runs/mono-timing --no-record
     cosim report runs/sweep-paper --timing-run runs/launch-h1e-4 --timing-mono runs/mono-timing
     python bench/bench.py
     python bench/bench_physics.py
+    python bench/bench_accuracy.py
     python bench/readme.py
 
 Blocks sit between ``<!-- begin generated: NAME -->`` and ``<!-- end generated: NAME -->``; the
@@ -35,17 +36,17 @@ def section(markdown: str, title: str) -> str:
 
 
 def fig12_pivot(body: str) -> str:
-    """Fig. 12 data as h down, scheme across: eq. 2 signed / absolute variant."""
+    """Fig. 12 data as h down, scheme across: eq. 2 absolute variant, total (coupling) [m]."""
     cells: dict[str, dict[str, str]] = {}
     schemes: list[str] = []
     for line in body.splitlines():
         parts = [p.strip() for p in line.strip().strip("|").split("|")]
-        if len(parts) < 5 or parts[0] in ("scheme", "") or set(parts[0]) <= {"-"}:
+        if len(parts) < 7 or parts[0] in ("scheme", "") or set(parts[0]) <= {"-"}:
             continue
-        scheme, h, status, signed, absolute = parts[:5]
+        scheme, h, status, total_abs, _total, coupling_abs = parts[:6]
         if scheme not in schemes:
             schemes.append(scheme)
-        cells.setdefault(h, {})[scheme] = f"{signed} / {absolute}" if status == "ok" else f"{status}"
+        cells.setdefault(h, {})[scheme] = f"{total_abs} ({coupling_abs})" if status == "ok" else f"{status}"
     rows = sorted(cells, key=float)
     out = ["| h [s] | " + " | ".join(schemes) + " |", "|---" * (len(schemes) + 1) + "|"]
     out += [f"| {h} | " + " | ".join(cells[h].get(s, "") for s in schemes) + " |" for h in rows]
@@ -60,11 +61,21 @@ def replace_block(text: str, name: str, body: str) -> str:
     return pattern.sub(lambda _: f"{begin}\n{body.strip()}\n{end}", text)
 
 
+def reference_block(acc: dict) -> str:
+    ref = acc["reference"]
+    lines = [f"`{ref['command']}` ({acc['date'][:10]}, `python bench/bench_accuracy.py --only-reference`): "
+             f"{ref['wall_s']:.1f} s wall on this {acc['cpus']}-core machine, levels side by side "
+             f"({ref['stepping_s']:.1f} s of stepping in all). Estimated RMS error (eq. 3) of every level and of the "
+             "extrapolated reference, and the observed order from the last three levels:", "", ref["table"]]
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--report", type=Path, default=ROOT / "runs" / "sweep-paper" / "report.md")
     ap.add_argument("--bench", type=Path, default=ROOT / "bench" / "results" / "bench.json")
     ap.add_argument("--physics", type=Path, default=ROOT / "bench" / "results" / "physics.json")
+    ap.add_argument("--accuracy", type=Path, default=ROOT / "bench" / "results" / "accuracy.json")
     ap.add_argument("--readme", type=Path, default=ROOT / "README.md")
     args = ap.parse_args()
     for path in (args.report, args.bench, args.readme):
@@ -82,7 +93,8 @@ def main() -> int:
         " (the commands are in `bench/readme.py`; the whole report with Figs. 4-11 is its `report.md`).",
         "### Table 2\n\n" + section(report, "Table 2"),
         "### Fig. 12: mean total error against h\n\n![Fig. 12](docs/results/fig12_mte_vs_h.png)\n\n"
-        "eq. 2 signed / absolute variant [m]:\n\n" + fig12_pivot(section(report, "Fig. 12 data")),
+        "Mean total error, eq. 2 absolute variant [m]: total, against the converged reference (coupling, against mono "
+        "at the same micro step):\n\n" + fig12_pivot(section(report, "Fig. 12 data")),
         "### Findings\n\n" + section(report, "Findings"),
         "### Where our curve departs from the paper's\n\n" + section(report, "Where our curve departs"),
         "### Wall time at h = 1e-4 s\n\n" + section(report, "Wall time"),
@@ -95,6 +107,8 @@ def main() -> int:
     if args.physics.is_file():  # python bench/bench_physics.py: forces, memory, cold start
         physics = json.loads(args.physics.read_text(encoding="utf-8"))
         text = replace_block(text, "physics", physics["table_markdown"])
+    if args.accuracy.is_file():  # python bench/bench_accuracy.py: the converged reference's cost and error
+        text = replace_block(text, "reference", reference_block(json.loads(args.accuracy.read_text(encoding="utf-8"))))
     args.readme.write_text(text, encoding="utf-8")
     print(f"README: results from {args.report}, performance from {args.bench} ({bench['date'][:10]})")
     return 0
