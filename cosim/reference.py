@@ -84,12 +84,19 @@ class Level:
     wall_s: float
 
 
-def level_scenario(sc: Scenario, dt: float) -> Scenario:
-    return sc.with_overrides([f"scenario.micro_step_s={dt!r}", f"cosim.macro_step_s={dt!r}"])
+def level_scenario(sc: Scenario, dt: float, stride: int) -> Scenario:
+    """The scenario at micro step ``dt`` = its own over ``stride``, for ``stride`` times its steps
+    (its duration rounded to whole steps of its own micro step, as every run does)."""
+    sets = [f"scenario.micro_step_s={dt!r}", f"cosim.macro_step_s={dt!r}",
+            f"scenario.duration_s={sc.n_steps * sc.micro_step!r}"]
+    per_rev = int(sc["scenario"].get("micro_steps_per_revolution", 0))
+    if per_rev:
+        sets.append(f"scenario.micro_steps_per_revolution={per_rev * stride}")
+    return sc.with_overrides(sets)
 
 
 def _run_level(sc: Scenario, dt: float, stride: int, out: Path) -> Level:
-    lsc = level_scenario(sc, dt)
+    lsc = level_scenario(sc, dt, stride)
     write_run_dir(out, lsc)
     result = monolithic.run(lsc, out, stride=stride)
     write_json(out / "summary.json", {

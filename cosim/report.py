@@ -789,9 +789,10 @@ def sampling_note(sc: dict[str, Any], ts: dict[str, float]) -> str:
         hf, name, fm = near[0]
         text += (f". WARNING: its harmonic at {hf:.4g} Hz lies within {SAMPLING_NEAR * 100:.0f} % of the {name} mode "
                  f"({fm:.4g} Hz), which the sampling pattern can excite: the mono's error in that body may be a beat. "
-                 f"A micro step with whole samples per revolution avoids it, e.g. scenario.micro_step_s = "
-                 f"{60.0 / (sc['cutting']['spindle_speed_rpm'] * round(info['samples_per_revolution'])):.6g} s "
-                 f"({round(info['samples_per_revolution'])} per revolution)")
+                 f"A micro step with whole samples per revolution avoids it: scenario.micro_steps_per_revolution = "
+                 f"{round(info['samples_per_revolution'])} (a micro step of "
+                 f"{60.0 / (sc['cutting']['spindle_speed_rpm'] * round(info['samples_per_revolution'])):.6g} s; the "
+                 "macro step must then be a whole multiple of it)")
     return text + "."
 
 

@@ -54,6 +54,9 @@ SPEC: dict[str, dict[str, Field]] = {
         "description": Field("str", default="", doc="free text"),
         "duration_s": _f(doc="simulated time"),
         "micro_step_s": _f(doc="fixed integration step of every subsystem and of the monolithic reference"),
+        "micro_steps_per_revolution": Field("int", "nonneg", default=0,
+                                            doc="if > 0: the micro step is the spindle revolution over this many "
+                                                "(micro_step_s must lie within 10 % of it); 0: micro_step_s as given"),
     },
     "robot": {
         "mass_kg": _f(doc="robot point mass (half the tool mass is added to it)"),
@@ -283,13 +286,24 @@ def _cross_checks(d: dict[str, dict[str, Any]]) -> None:
                    f"at most the tool diameter tool.diameter_mm = {tool['diameter_mm']}")
     if tool["runout_offset_um"] * 1e-3 >= tool["diameter_mm"] / 2:
         raise _bad("tool.runout_offset_um", tool["runout_offset_um"], "an offset smaller than the tool radius")
+    per_rev = sc["micro_steps_per_revolution"]
+    if per_rev:
+        # a whole number of samples per revolution: the samples fall at the same tooth angles every
+        # revolution, so the sampling pattern has no beat below the spindle frequency
+        exact = 60.0 / (cut["spindle_speed_rpm"] * per_rev)
+        if abs(exact - sc["micro_step_s"]) > 0.1 * exact:
+            raise _bad("scenario.micro_steps_per_revolution", per_rev,
+                       f"a count whose micro step (60 / (cutting.spindle_speed_rpm * count) = {exact:.6g} s) lies "
+                       f"within 10 % of scenario.micro_step_s = {sc['micro_step_s']} (change both)")
+        sc["micro_step_s"] = exact
     micro = sc["micro_step_s"]
     if sc["duration_s"] < micro:
         raise _bad("scenario.duration_s", sc["duration_s"], f"at least one micro step ({micro} s)")
     macro = d["cosim"]["macro_step_s"]
     ratio = macro / micro
     if not math.isfinite(ratio) or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
-        raise _bad("cosim.macro_step_s", macro, f"a whole multiple of scenario.micro_step_s = {micro}")
+        raise _bad("cosim.macro_step_s", macro, f"a whole multiple of scenario.micro_step_s = {micro}" + (
+            f" (the revolution over scenario.micro_steps_per_revolution = {per_rev})" if per_rev else ""))
 
 
 def parse_text(text: str, source: str = "<memory>") -> Scenario:

@@ -516,3 +516,16 @@ def test_macro_over_micro_ratio_overflows(tmp_path: Path, capsys: pytest.Capture
     sets = ("scenario.micro_step_s=1e-300", "cosim.macro_step_s=1e300", "scenario.duration_s=1e300")
     rc, out, err = run_cli(capsys, mono(SHORT, tmp_path / "out", *sets))
     assert_user_error(rc, out, err, ("cosim.macro_step_s = 1e+300",))
+
+
+def test_micro_steps_per_revolution() -> None:
+    """A micro step that is a whole fraction of the spindle revolution: derived, recorded, validated."""
+    paper = ROOT / "scenarios" / "paper.toml"
+    sc = scenario.load(paper, ["scenario.micro_steps_per_revolution=540", "cosim.macro_step_s=9.876543209876543e-05"])
+    assert sc.micro_step == pytest.approx(60.0 / (11250 * 540), rel=1e-15) and sc.micro_per_macro == 10
+    with pytest.raises(scenario.ScenarioError, match=r"scenario.micro_steps_per_revolution = 54: .*within 10 %"):
+        scenario.load(paper, ["scenario.micro_steps_per_revolution=54"])
+    with pytest.raises(scenario.ScenarioError, match=r"cosim.macro_step_s = 1e-05: .*micro_steps_per_revolution = 540"):
+        scenario.load(paper, ["scenario.micro_steps_per_revolution=540"])
+    with pytest.raises(scenario.ScenarioError, match=r"micro_steps_per_revolution = -1: expected an integer >= 0"):
+        scenario.load(paper, ["scenario.micro_steps_per_revolution=-1"])
