@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 
 from cosim import timeseries
+from cosim.scenario import _REQUIRED as REQUIRED
+from cosim.scenario import SPEC
 
 
 class CompareError(ValueError):
@@ -96,8 +98,14 @@ def _check_scenarios(a: Run, b: Run) -> None:
     converged = CONVERGED in (a.summary.get("kind"), b.summary.get("kind"))
     for section in PHYSICS_SECTIONS + ("scenario",):
         sa, sb = dict(a.scenario.get(section, {})), dict(b.scenario.get(section, {}))
+        # a key added since one of the runs was made has its default there
+        for key, spec in SPEC.get(section, {}).items():
+            if spec.default is not REQUIRED:
+                sa.setdefault(key, spec.default)
+                sb.setdefault(key, spec.default)
         if section == "scenario":
-            for key in ("name", "description") + (("micro_step_s",) if converged else ()):
+            steps = ("micro_step_s", "micro_steps_per_revolution") if converged else ()
+            for key in ("name", "description", *steps):
                 sa.pop(key, None)
                 sb.pop(key, None)
         if sa != sb:
