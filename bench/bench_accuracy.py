@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -43,22 +44,27 @@ def _rms(x: np.ndarray) -> float:
 
 def bench_reference(tmp: Path) -> dict:
     out = tmp / "paper-reference"
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "cosim.cli", "reference", str(PAPER), "--out", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=1200, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     wall = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr[-2000:])
     s = json.loads((out / "summary.json").read_text())
     print(proc.stdout)
     return {"command": "cosim reference scenarios/paper.toml --out DIR", "process_wall_s": round(wall, 2),
+            "process_cpu_s": round(cpu, 2), "load_average_1min_before": round(load, 2),
             "wall_s": s["wall_time_s"], "stepping_s": s["compute_s"],
             "levels": [{k: lv[k] for k in ("micro_step_s", "compute_s", "samples_per_revolution", "chip_search_misses")}
                        | {"rmse_m": lv["estimated_error"]["rmse_m"],
                           "mean_total_abs_error_m": lv["estimated_error"]["mean_total_abs_error_m"]}
                        for lv in s["levels"]],
             "observed_order": s["observed_order_all_columns"], "estimated_error": s["estimated_error"],
-            "table": proc.stdout.strip()}
+            "table": reference.table(s)}
 
 
 def bench_levels(tmp: Path) -> dict:

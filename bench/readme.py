@@ -63,10 +63,13 @@ def replace_block(text: str, name: str, body: str) -> str:
 
 def reference_block(acc: dict) -> str:
     ref = acc["reference"]
+    load = ref.get("load_average_1min_before")
     lines = [f"`{ref['command']}` ({acc['date'][:10]}, `python bench/bench_accuracy.py --only-reference`): "
-             f"{ref['wall_s']:.1f} s wall on this {acc['cpus']}-core machine, levels side by side "
-             f"({ref['stepping_s']:.1f} s of stepping in all). Estimated RMS error (eq. 3) of every level and of the "
-             "extrapolated reference, and the observed order from the last three levels:", "", ref["table"]]
+             f"{ref['wall_s']:.1f} s wall on this {acc['cpus']}-core machine, levels side by side, "
+             f"{ref['process_cpu_s']:.1f} s of CPU" + (f" (shared machine, load average {load:g} when it started)"
+                                                       if load is not None else "") +
+             ". Estimated RMS error (eq. 3) of every level and of the extrapolated reference, and the observed order "
+             "from the last three levels:", "", ref["table"]]
     return "\n".join(lines)
 
 
