@@ -9,26 +9,22 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 
 from cosim import __version__
 from cosim.progress import Progress
-from cosim.rundir import write_json, write_run_dir
+from cosim.rundir import SWEEP_FILES, prepare_out, write_json, write_run_dir
 from cosim.scenario import Scenario, ScenarioError, load
+from cosim.usage import STEP_TIMEOUT_RANGE, UserError, check_environment, seconds
+from cosim.usage import OneLineParser as _Parser
 
-
-class UserError(Exception):
-    """A mistake in the command line or its inputs: printed as one line, exit code 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        raise UserError(f"{self.prog}: {message}")
+ZENOH_COMMANDS = ("launch", "router", "record", "view", "replay")  # the ones that read COSIM_* (cosim.usage)
 
 
 def _scenario(args: argparse.Namespace) -> Scenario:
@@ -51,22 +47,19 @@ def _add_endpoints(p: argparse.ArgumentParser, prefix: str = "") -> None:
 
 def cmd_mono(args: argparse.Namespace) -> int:
     sc = _scenario(args)
-    from cosim import monolithic
+    import uuid
 
+    from cosim import monolithic
+    from cosim.transport import check_run_id
+
+    run_id = check_run_id(args.run) if args.run else f"mono-{uuid.uuid4().hex[:8]}"
     out = Path(args.out)
+    prepare_out(out, args.force)
     write_run_dir(out, sc)
     progress = Progress("mono", sc.n_steps, enabled=not args.quiet)
     recording = None
     if not args.no_record:
-        import uuid
-
         from cosim.runlog import FILENAME, MonoRecording
-        from cosim.transport import check_run_id
-
-        try:
-            run_id = check_run_id(args.run) if args.run else f"mono-{uuid.uuid4().hex[:8]}"
-        except ValueError as exc:
-            raise UserError(f"--run: {exc}") from None
         from master_node.harness import participant_class
 
         recording = MonoRecording(out / FILENAME, run_id, sc.data, Path(sc.source) if sc.source else None,
@@ -115,8 +108,12 @@ def cmd_reference(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     levels = args.levels or reference.LEVELS
+    ratio = args.ratio or reference.RATIO
+    for i in range(levels):  # the one-line error for a level the scenario's bounds refuse, before anything runs
+        reference.level_scenario(sc, sc.micro_step / ratio**i, ratio**i)
+    prepare_out(out, args.force)
     progress = Progress("reference", levels, enabled=not args.quiet)
-    summary = reference.converged(sc, out, levels, args.ratio or reference.RATIO, args.jobs, progress=progress)
+    summary = reference.converged(sc, out, levels, ratio, args.jobs, progress=progress)
     progress.close()
     print(reference.table(summary))
     print(f"reference: {levels} levels (ratio {summary['ratio']}) in {summary['wall_time_s']:.1f} s wall "
@@ -193,6 +190,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from master_node import harness
 
     out = Path(args.out)
+    prepare_out(out, args.force)
     write_run_dir(out, sc)
     progress = Progress("run", sc.n_macro, enabled=not args.quiet)
     from cosim.algorithms import CouplingError
@@ -257,16 +255,18 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     import zenoh
 
-    from cosim.transport import DEFAULT_ENDPOINT, ConfigError, endpoints, process_config
+    from cosim import auth
+    from cosim.transport import DEFAULT_ENDPOINT, ConfigError, endpoints, open_session, process_config
 
     listen = endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
     try:
         conf = process_config("router", args.listen, args.connect, hub=True)
-    except ConfigError as exc:
+        key = auth.load()  # with it, the router links only with the run's own processes
+    except (ConfigError, auth.RunKeyError) as exc:
         raise UserError(f"router: {exc}") from None
     conf.insert_json5("adminspace/enabled", "true")  # read-only: the master asks it whether it is alive
     try:
-        session = zenoh.open(conf)
+        session = open_session(conf, key)
     except zenoh.ZError as exc:
         raise UserError(f"router: cannot listen on {', '.join(listen)}: {exc}") from None
     done = threading.Event()
@@ -279,41 +279,79 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_key(args: argparse.Namespace) -> int:
+    from cosim import auth
+
+    path = Path(args.file)
+    try:
+        auth.write(path, auth.new_key())
+    except FileExistsError:
+        raise UserError(f"key file {args.file}: exists already (a run's processes must share one key: "
+                        f"reuse it, or remove it first)") from None
+    except OSError as exc:
+        raise UserError(f"key file {args.file}: cannot create it ({exc.strerror})") from None
+    print(f"key {auth.fingerprint(auth.parse(path.read_bytes(), args.file))} -> {args.file} (mode 600); give it to "
+          f"every process of the run as COSIM_KEY_FILE")
+    return 0
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     import os
     import signal
     import subprocess
     import uuid
 
+    from cosim import auth
     from cosim.transport import check_run_id, free_port
 
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
+    # the run's key: the user's (COSIM_KEY_FILE, to let other processes join), else a new one
+    # per run, handed to each child through a pipe of its own (never argv, env or a file)
+    key = auth.load(dict(os.environ, COSIM_INSECURE=os.environ.get("COSIM_INSECURE") or "1"))
+    if key is None and os.environ.get("COSIM_INSECURE", "").strip().lower() not in ("1", "true", "yes"):
+        key = auth.new_key()
     run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = Path(args.out)
+    prepare_out(out, args.force)
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     sets = [item for kv in args.set for item in ("--set", kv)]
     master_cmd = [sys.executable, "-m", "master_node", str(args.scenario), "--out", str(out), "--run", run,
                   "--listen", endpoint, *sets] + (["--quiet"] if args.quiet else []) + \
+        ([] if args.step_timeout is None else ["--step-timeout", repr(args.step_timeout)]) + \
         ([] if args.no_record else ["--record", str(out / "run.mcap")]) + \
         (["--rerun", *args.rerun] if args.rerun else []) + (["--reference", args.reference] if args.reference else [])
     procs: dict[str, subprocess.Popen[bytes]] = {}
     # the data plane: each participant listens on a port of its own and connects to the master
     # and to every participant before it, so that no link depends on Zenoh's gossip; which lets
     # the three use the low-latency transport (cosim.transport.config)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = {k: v for k, v in os.environ.items() if k not in ("COSIM_KEY_FILE", "COSIM_KEY_FD")}
+    env.update(PYTHONUNBUFFERED="1")
     env.setdefault("COSIM_LOWLATENCY", "1")
+
+    def spawn(cmd: list[str], **kw: Any) -> subprocess.Popen[bytes]:
+        if key is None:
+            return subprocess.Popen(cmd, env=env, **kw)
+        read, write = os.pipe()
+        try:
+            proc = subprocess.Popen(cmd, env=dict(env, COSIM_KEY_FD=str(read)), pass_fds=(read,), **kw)
+        finally:
+            os.close(read)
+        with os.fdopen(write, "w") as pipe:
+            pipe.write(key.hex())
+        return proc
+
     print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
     try:
-        procs["master"] = subprocess.Popen(master_cmd, env=env)
+        procs["master"] = spawn(master_cmd)
         wired = [endpoint]
         for role in ("robot", "workpiece"):
             own = f"tcp/127.0.0.1:{free_port()}"
             with open(logs / f"{role}.log", "wb") as log_file:
-                procs[role] = subprocess.Popen([sys.executable, "-m", f"{role}_node", "--run", run, "--listen", own,
-                                                *(x for ep in wired for x in ("--connect", ep))],
-                                               env=env, stdout=log_file, stderr=subprocess.STDOUT)
+                procs[role] = spawn([sys.executable, "-m", f"{role}_node", "--run", run, "--listen", own,
+                                     *(x for ep in wired for x in ("--connect", ep))],
+                                    stdout=log_file, stderr=subprocess.STDOUT)
             wired.append(own)
         code = procs["master"].wait()
     except KeyboardInterrupt:
@@ -344,10 +382,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     from cosim import recording
     from cosim.transport import check_run_id, process_config
 
-    try:
-        run = check_run_id(args.run)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
+    run = check_run_id(args.run)
     scenario_file = Path(args.scenario) if args.scenario else None
     if args.stdin:  # fed by the master that started this process (cosim.observer)
         import json
@@ -391,6 +426,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             load(args.scenario, args.set + [f"cosim.scheme={scheme}", f"cosim.macro_step_s={h!r}"])
     if args.converged and not (Path(args.converged) / "summary.json").is_file():
         raise UserError(f"--converged {args.converged}: no summary.json there (expected a cosim reference directory)")
+    prepare_out(Path(args.out), args.force, holds=SWEEP_FILES)
     converged: Path | bool = Path(args.converged) if args.converged else not args.no_converged
     try:
         result = sweep.sweep(args.scenario, hs, schemes, Path(args.out), args.set, args.jobs, converged=converged)
@@ -424,8 +460,21 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
     src, _run = _recording(args.mcap)
     dst = Path(args.out) if args.out else src.with_name(src.stem + ".recovered.mcap")
-    n = recording.recover(src, dst)
-    print(f"recovered {n} messages from {src} -> {dst}")
+    if dst.exists() and dst.samefile(src):
+        raise UserError(f"recover: --out {dst} is the damaged file itself; expected another path (it is read "
+                        "while the recovered file is written)")
+    try:
+        r = recording.recover(src, dst)
+    except OSError as exc:
+        raise UserError(f"recover: cannot write {dst} ({exc.strerror})") from None
+    dropped = f"{sum(r.lost.values())}" + (" and what followed the cut (no summary to count it)" if r.uncounted else "")
+    print(f"recovered {r.count} messages from {src} -> {dst} in {r.seconds:.2f} s: dropped {dropped}; kept "
+          f"{r.metadata} metadata, {r.attachments} attachments, {r.schemas} schemas"
+          + (" (the scenario metadata rebuilt from the init message)" if r.rebuilt_scenario else ""))
+    for topic in sorted(set(r.saved) | set(r.lost)):
+        print(f"  {topic}: saved {r.saved[topic]}, dropped {r.lost[topic]}")
+    if r.damage is not None:
+        print(f"warning: {r.damage}", file=sys.stderr)
     return 0
 
 
@@ -501,11 +550,11 @@ def _redrive(src: Path, args: argparse.Namespace) -> int:
 def _republish(src: Path, run: str, args: argparse.Namespace) -> int:
     import uuid
 
-    from cosim import codec, recording
+    from cosim import auth, codec, recording
     from cosim.transport import Bus, check_run_id, process_config
 
-    new_run = check_run_id(args.new_run) if args.new_run else f"replay-{uuid.uuid4().hex[:8]}"
-    bus = Bus(new_run, process_config("peer", args.listen, args.connect))
+    new_run = check_run_id(args.new_run, "--new-run") if args.new_run else f"replay-{uuid.uuid4().hex[:8]}"
+    bus = Bus(new_run, process_config("peer", args.listen, args.connect), auth.load())
     n = 0
     try:
         time.sleep(0.5)  # let the session meet its peers before publishing
@@ -549,12 +598,13 @@ def _view_from_bus(args: argparse.Namespace, run: str, view: Any) -> None:
     import signal
     import threading
 
+    from cosim import auth
     from cosim.transport import Bus, process_config
 
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    bus = Bus(run, process_config("peer", args.listen, args.connect))
+    bus = Bus(run, process_config("peer", args.listen, args.connect), auth.load())
     lock = threading.Lock()
 
     def on_sample(key: str, payload: bytes) -> None:
@@ -607,6 +657,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--out", required=True, help="output directory (timeseries.npy, summary.json)")
     m.add_argument("--run", help="run id in the recording (default: mono-<random>)")
     m.add_argument("--no-record", action="store_true", help="do not record the time series to OUT/run.mcap")
+    m.add_argument("--force", action="store_true", help="replace OUT if it holds a run (removed first, whole)")
     m.set_defaults(func=cmd_mono)
 
     rf = sub.add_parser("reference", help="converged reference: mono at refined micro steps, Richardson-extrapolated, "
@@ -617,6 +668,7 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--levels", type=int, help="micro steps dt, dt/r, ...; the last three are extrapolated (default 4)")
     rf.add_argument("--ratio", type=int, help="refinement ratio r (default 2)")
     rf.add_argument("--jobs", type=int, help="levels run side by side (default: the number of cores)")
+    rf.add_argument("--force", action="store_true", help="replace OUT if it holds a run already (removed first, whole)")
     rf.set_defaults(func=cmd_reference)
 
     f = sub.add_parser("forces", help="cutting forces of a rigid tool at the nominal feed")
@@ -634,6 +686,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--h", help="macro step in s, a whole multiple of the micro step (cosim.macro_step_s)")
     r.add_argument("--extrapolation", help="0, 1 or 2 (cosim.extrapolation)")
     r.add_argument("--acceleration", help="none, constant, aitken or iqn-ils (cosim.acceleration)")
+    r.add_argument("--force", action="store_true", help="replace OUT if it holds a run (removed first, whole)")
     r.set_defaults(func=cmd_run)
 
     c = sub.add_parser("compare", help="accuracy of a run against a reference (eqs. 1-3, energy residual)")
@@ -652,7 +705,14 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--rerun", nargs="+", metavar="SINK", help="live Rerun view: spawn | connect [URL] | save FILE.rrd "
                                                               "| serve")
     la.add_argument("--reference", help="with --rerun: a cosim mono run directory for the eq. 1 error plots")
+    la.add_argument("--force", action="store_true", help="replace OUT if it holds a run (removed first, whole)")
+    la.add_argument("--step-timeout", type=seconds("--step-timeout", *STEP_TIMEOUT_RANGE),
+                    help="seconds without progress after which a participant counts as hung (default: the master's)")
     la.set_defaults(func=cmd_launch)
+
+    ky = sub.add_parser("key", help="make a run key file (COSIM_KEY_FILE) for processes started by hand or in containers")
+    ky.add_argument("file", help="where to write it (created with mode 600; refused if it exists)")
+    ky.set_defaults(func=cmd_key)
 
     ro = sub.add_parser("router", help="a Zenoh router, for nodes on several machines")
     ro.add_argument("--listen", action="append", help="endpoint(s) (default tcp/127.0.0.1:7447; env COSIM_LISTEN)")
@@ -686,6 +746,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--scheme", default="iterative", help="comma-separated schemes (default iterative)")
     sw.add_argument("--out", required=True, help="output directory (one run directory per case, sweep.json)")
     sw.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
+    sw.add_argument("--force", action="store_true", help="replace OUT if it holds a sweep already (removed first, whole)")
     sw.add_argument("--converged", help="an existing cosim reference directory for the total error (default: one is "
                                         "computed into OUT/converged)")
     sw.add_argument("--no-converged", action="store_true", help="no converged reference: coupling errors only")
@@ -731,20 +792,40 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_WARNINGS: list[str] = []
+_show_warning = warnings.showwarning
+
+
+def _keep_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    if category.__name__ == "DamagedRecording":  # cosim.recording's: one line, said once the command is done
+        _WARNINGS.append(f"warning: {message}")
+    else:
+        _show_warning(message, category, filename, lineno, file, line)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in PROCESS_COMMANDS:
         return _process_command(argv[0], argv[1:])
+    warnings.showwarning = _keep_warning
+    _WARNINGS.clear()
     try:
         args = build_parser().parse_args(argv)
-        return int(args.func(args))
+        if args.command in ZENOH_COMMANDS:
+            check_environment()  # before a process starts or a file is made
+        code = int(args.func(args))
+        for line in _WARNINGS:  # a failed command says its one error line only
+            print(line, file=sys.stderr)
+        return code
     except (UserError, ScenarioError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    except ValueError as exc:  # a bad Zenoh setting in the environment (COSIM_LEASE_S, COSIM_TLS_*, ...)
+    except ValueError as exc:  # a bad Zenoh setting or run key in the environment (COSIM_LEASE_S, COSIM_KEY_FILE, ...)
+        from cosim.auth import RunKeyError
         from cosim.transport import ConfigError
 
-        if not isinstance(exc, ConfigError):
+        if not isinstance(exc, (ConfigError, RunKeyError)):
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
