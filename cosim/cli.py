@@ -117,6 +117,7 @@ def cmd_mono(args: argparse.Namespace) -> int:
     if status == "ok" and incomplete:
         status, reason, code = "incomplete", "run complete, but " + "; ".join(i["why"] for i in incomplete), 1
     summary.update(status=status, reason=reason, incomplete=incomplete)
+    _warn_misses(result.search_misses)
     return _finish(out, summary, code, f"mono: {sc.n_steps} steps of {sc.micro_step:g} s in {result.wall_s:.2f} s "
                                        f"wall ({result.compute_s:.2f} s stepping) -> {out}/timeseries.npy")
 
@@ -163,6 +164,36 @@ def _finish(out: Path, summary: dict[str, Any], code: int, done: str) -> int:
         print(f"error: {summary['reason']} ({summary['rows']} rows in {out}/timeseries.npy, status "
               f"{summary['status']} in {out}/summary.json)", file=sys.stderr)
     return code
+
+
+def cmd_reference(args: argparse.Namespace) -> int:
+    sc = _scenario(args)
+    if args.levels is not None and args.levels < 3:
+        raise UserError(f"--levels = {args.levels}: expected at least 3 (the observed order needs three)")
+    if args.ratio is not None and args.ratio < 2:
+        raise UserError(f"--ratio = {args.ratio}: expected an integer of at least 2")
+    from cosim import reference
+
+    out = Path(args.out)
+    levels = args.levels or reference.LEVELS
+    ratio = args.ratio or reference.RATIO
+    for i in range(levels):  # the one-line error for a level the scenario's bounds refuse, before anything runs
+        reference.level_scenario(sc, sc.micro_step / ratio**i, ratio**i)
+    prepare_out(out, args.force)
+    progress = Progress("reference", levels, enabled=not args.quiet)
+    summary = reference.converged(sc, out, levels, ratio, args.jobs, progress=progress)
+    progress.close()
+    print(reference.table(summary))
+    print(f"reference: {levels} levels (ratio {summary['ratio']}) in {summary['wall_time_s']:.1f} s wall "
+          f"({summary['compute_s']:.1f} s stepping) -> {out}/timeseries.npy, {out}/summary.json")
+    _warn_misses(summary["chip_search_misses"])
+    return 0
+
+
+def _warn_misses(misses: int | None) -> None:
+    if misses:
+        print(f"warning: {misses} chip-search misses (a pass of a tooth not found where the geometry allows: "
+              "the chip thickness there is wrong; see summary.json chip_search_misses)", file=sys.stderr)
 
 
 def cmd_forces(args: argparse.Namespace) -> int:
@@ -216,6 +247,7 @@ def cmd_forces(args: argparse.Namespace) -> int:
     print("  Altintas closed form [N]   " + ", ".join(f"{v:8.3f}" for v in closed) +
           "   (h = c sin phi; whole revolutions, steady cut)")
     print("         peak |F| [N]        " + ", ".join(f"{v:8.3f}" for v in peaks))
+    _warn_misses(int(cut.misses[0]))
     return 0
 
 
@@ -250,6 +282,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if result.not_converged:
         print(f"warning: {result.not_converged} macro steps did not converge within "
               f"cosim.max_iterations = {c['max_iterations']}", file=sys.stderr)
+    _warn_misses(summary["chip_search_misses"])
     return code
 
 
@@ -257,7 +290,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from cosim import metrics
 
     try:
-        result = metrics.compare(args.run, args.reference)
+        result = metrics.split(args.run, args.reference, args.converged) if args.converged else \
+            metrics.compare(args.run, args.reference)
     except metrics.CompareError as exc:
         raise UserError(str(exc)) from None
     print(metrics.markdown(result))
@@ -278,7 +312,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from cosim import report
 
     try:
-        result = report.write_report(args.dir, args.out, args.timing_run, args.timing_mono)
+        result = report.write_report(args.dir, args.out, args.timing_run, args.timing_mono, converged=args.converged)
     except report.ReportError as exc:
         raise UserError(str(exc)) from None
     print(f"report: {len(result.figures)} figures -> {result.path}")
@@ -501,24 +535,30 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     _scenario(args)  # the one-line error for a bad scenario, before anything runs
     try:
-        hs = [float(v) for v in args.h.split(",") if v.strip()]
+        hs = [float(v) for v in args.h.split(",") if v.strip()] if args.h else list(sweep.DEFAULT_HS)
     except ValueError:
         raise UserError(f"--h = {args.h!r}: expected comma-separated macro steps in s, e.g. 1e-5,1e-4") from None
     schemes = [v.strip() for v in args.scheme.split(",") if v.strip()]
     for scheme in schemes:  # same validation as the file, for each combination
         for h in hs:
             load(args.scenario, args.set + [f"cosim.scheme={scheme}", f"cosim.macro_step_s={h!r}"])
+    if args.converged and not (Path(args.converged) / "summary.json").is_file():
+        raise UserError(f"--converged {args.converged}: no summary.json there (expected a cosim reference directory)")
     prepare_out(Path(args.out), args.force, holds=SWEEP_FILES)
+    converged: Path | bool = Path(args.converged) if args.converged else not args.no_converged
     try:
-        result = sweep.sweep(args.scenario, hs, schemes, Path(args.out), args.set, args.jobs)
+        result = sweep.sweep(args.scenario, hs, schemes, Path(args.out), args.set, args.jobs, converged=converged)
     except RuntimeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    print("| scheme | h [s] | status | mean total error [m] | RMSE q7 [m] |")
-    print("|---|---|---|---|---|")
+    print("| scheme | h [s] | status | mean total error, coupling [m] | RMSE q7, coupling [m] | "
+          "mean total abs error, total [m] |")
+    print("|---|---|---|---|---|---|")
     for e in result["runs"]:
         m = e.get("metrics")
-        cells = (f"{m['mean_total_error_m']:.3e} | {m['rmse_m']['q7_m']:.3e}" if m else f"{e.get('reason', '')} | -")
+        total = m["split"]["total"]["mean_total_abs_error_m"] if m and "split" in m else None
+        cells = (f"{m['mean_total_error_m']:.3e} | {m['rmse_m']['q7_m']:.3e} | "
+                 f"{'-' if total is None else f'{total:.3e}'}" if m else f"{e.get('reason', '')} | - | -")
         print(f"| {e['scheme']} | {e['h']:g} | {e['status']} | {cells} |")
     return 0
 
@@ -765,6 +805,17 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--force", action="store_true", help="replace OUT if it holds a run (removed first, whole)")
     m.set_defaults(func=cmd_mono)
 
+    rf = sub.add_parser("reference", help="converged reference: mono at refined micro steps, Richardson-extrapolated, "
+                                          "with the observed order and the error of every level")
+    _add_scenario(rf)
+    rf.add_argument("--out", required=True, help="output directory (timeseries.npy: the reference for cosim compare, "
+                                                 "summary.json, levels/)")
+    rf.add_argument("--levels", type=int, help="micro steps dt, dt/r, ...; the last three are extrapolated (default 4)")
+    rf.add_argument("--ratio", type=int, help="refinement ratio r (default 2)")
+    rf.add_argument("--jobs", type=int, help="levels run side by side (default: the number of cores)")
+    rf.add_argument("--force", action="store_true", help="replace OUT if it holds a run already (removed first, whole)")
+    rf.set_defaults(func=cmd_reference)
+
     f = sub.add_parser("forces", help="cutting forces of a rigid tool at the nominal feed")
     _add_scenario(f)
     f.add_argument("--revolutions", type=float, default=10.0, help="spindle revolutions to simulate")
@@ -786,6 +837,8 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("compare", help="accuracy of a run against a reference (eqs. 1-3, energy residual)")
     c.add_argument("run", help="run directory (the co-simulation)")
     c.add_argument("reference", help="reference run directory (usually cosim mono)")
+    c.add_argument("--converged", help="a cosim reference directory: adds the error split (coupling against "
+                                       "REFERENCE, discretisation of REFERENCE, total against CONVERGED)")
     c.add_argument("--json", help="where to write the JSON (default RUN/compare.json)")
     c.set_defaults(func=cmd_compare)
 
@@ -834,11 +887,15 @@ def build_parser() -> argparse.ArgumentParser:
     ex.set_defaults(func=cmd_export)
     sw = sub.add_parser("sweep", help="one co-simulation per macro step (and scheme), each against one mono run")
     _add_scenario(sw)
-    sw.add_argument("--h", required=True, help="comma-separated macro steps in s, e.g. 1e-5,2e-5,1e-4")
+    sw.add_argument("--h", help="comma-separated macro steps in s (default 1e-5,2e-5,5e-5,1e-4,2e-4,5e-4,1e-3,2e-3,"
+                                "5e-3,1e-2)")
     sw.add_argument("--scheme", default="iterative", help="comma-separated schemes (default iterative)")
     sw.add_argument("--out", required=True, help="output directory (one run directory per case, sweep.json)")
     sw.add_argument("--jobs", type=int, help="parallel runs (default: the number of cores)")
     sw.add_argument("--force", action="store_true", help="replace OUT if it holds a sweep already (removed first, whole)")
+    sw.add_argument("--converged", help="an existing cosim reference directory for the total error (default: one is "
+                                        "computed into OUT/converged)")
+    sw.add_argument("--no-converged", action="store_true", help="no converged reference: coupling errors only")
     sw.set_defaults(func=cmd_sweep)
     rpt = sub.add_parser("report", help="the paper's figures and tables from a sweep directory (report.md, figures/)")
     rpt.add_argument("dir", help="a cosim sweep --out directory (sweep.json, mono/, one run directory per case)")
@@ -846,6 +903,8 @@ def build_parser() -> argparse.ArgumentParser:
     rpt.add_argument("--timing-run", help="co-simulation run directory for the wall-time table, e.g. from cosim launch "
                                           "at h = 1e-4 s (default: the sweep's run, which ran in parallel)")
     rpt.add_argument("--timing-mono", help="cosim mono run directory for the wall-time table (default: the sweep's)")
+    rpt.add_argument("--converged", help="a cosim reference directory for the total error and the split (default: the "
+                                         "sweep's own, if it made one)")
     rpt.set_defaults(func=cmd_report)
 
     rp = sub.add_parser("replay", help="replay an MCAP recording (into Rerun)")

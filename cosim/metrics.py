@@ -7,7 +7,8 @@ interface energy residual the paper left out.
 - eq. 3, ``RMSE_k = sqrt(sum_t e_k(t)^2 / N_inc)``;
 - energy residual: sum over the macro steps of (work of the coupling force on the robot) minus
   (work of the coupling force along the robot's motion as the workpiece side saw it); zero for a
-  monolithic run, where both sides see the same force and velocity.
+  monolithic run, where both sides see the same force and velocity. The signed sum cancels
+  between steps, so the sum of the per-step absolute values is given beside it.
 
 The sums run over the N_inc = (t_f - t_0) / h instants t_0 + h ... t_f of the coarser run; the
 finer run is sampled there, which requires its grid to contain the coarser one exactly.
@@ -23,6 +24,8 @@ from typing import Any
 import numpy as np
 
 from cosim import timeseries
+from cosim.scenario import _REQUIRED as REQUIRED
+from cosim.scenario import SPEC
 
 
 class CompareError(ValueError):
@@ -30,6 +33,8 @@ class CompareError(ValueError):
 
 
 PHYSICS_SECTIONS = ("robot", "tool", "workpiece", "cutting", "trajectory")
+CONVERGED = "converged-reference"  # summary kind of cosim reference
+SPLIT = ("coupling", "discretisation", "total")
 
 
 @dataclass
@@ -70,26 +75,37 @@ class Run:
         return float(t[1] - t[0]) if len(t) > 1 else 0.0
 
 
-def _aligned(a: Run, b: Run) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of a and b at the instants of the coarser grid."""
-    ta, tb = a.series["t_s"], b.series["t_s"]
-    coarse, fine = (a, b) if a.step >= b.step else (b, a)
-    ratio = coarse.step / fine.step if fine.step > 0 else 0.0
-    k = int(round(ratio))
-    tc, tf = coarse.series["t_s"], fine.series["t_s"]
-    if k < 1 or abs(ratio - k) > 1e-9 * ratio or len(tf) < (len(tc) - 1) * k + 1 or \
-            not np.allclose(tf[: (len(tc) - 1) * k + 1 : k], tc, rtol=0, atol=1e-9 * max(coarse.step, 1e-300)):
-        raise CompareError(f"time grids do not match: {a.path} has {len(ta)} rows every {a.step:g} s, "
-                           f"{b.path} has {len(tb)} rows every {b.step:g} s (expected one grid inside the other)")
-    rows_f = fine.series[: (len(tc) - 1) * k + 1 : k]
-    return (coarse.series, rows_f) if coarse is a else (rows_f, coarse.series)
+def _aligned(*runs: Run) -> list[np.ndarray]:
+    """Rows of every run at the instants of the coarsest grid."""
+    coarse = max(runs, key=lambda r: r.step)
+    tc = coarse.series["t_s"]
+    out = []
+    for fine in runs:
+        ratio = coarse.step / fine.step if fine.step > 0 else 0.0
+        k = int(round(ratio))
+        tf = fine.series["t_s"]
+        if k < 1 or abs(ratio - k) > 1e-9 * ratio or len(tf) < (len(tc) - 1) * k + 1 or \
+                not np.allclose(tf[: (len(tc) - 1) * k + 1 : k], tc, rtol=0, atol=1e-9 * max(coarse.step, 1e-300)):
+            raise CompareError(f"time grids do not match: {coarse.path} has {len(tc)} rows every {coarse.step:g} s, "
+                               f"{fine.path} has {len(tf)} rows every {fine.step:g} s (expected one grid inside the "
+                               "other)")
+        out.append(fine.series[: (len(tc) - 1) * k + 1 : k])
+    return out
 
 
 def _check_scenarios(a: Run, b: Run) -> None:
+    # a converged reference stands for every micro step (it is their limit)
+    converged = CONVERGED in (a.summary.get("kind"), b.summary.get("kind"))
     for section in PHYSICS_SECTIONS + ("scenario",):
         sa, sb = dict(a.scenario.get(section, {})), dict(b.scenario.get(section, {}))
+        # a key added since one of the runs was made has its default there
+        for key, spec in SPEC.get(section, {}).items():
+            if spec.default is not REQUIRED:
+                sa.setdefault(key, spec.default)
+                sb.setdefault(key, spec.default)
         if section == "scenario":
-            for key in ("name", "description"):
+            steps = ("micro_step_s", "micro_steps_per_revolution") if converged else ()
+            for key in ("name", "description", *steps):
                 sa.pop(key, None)
                 sb.pop(key, None)
         if sa != sb:
@@ -99,26 +115,70 @@ def _check_scenarios(a: Run, b: Run) -> None:
                                f"{sb.get(key)!r} in {b.path}")
 
 
+def indicators(err: np.ndarray) -> dict[str, Any]:
+    """Eqs. 1-3 of an error ``err[k, i]`` (dof k of ``timeseries.DOFS``, the N_inc instants i)."""
+    n_inc = err.shape[1]
+    return {
+        "rmse_m": {q: float(np.sqrt(np.mean(e * e))) for q, e in zip(timeseries.DOFS, err, strict=True)},
+        "max_abs_error_m": {q: float(np.abs(e).max()) for q, e in zip(timeseries.DOFS, err, strict=True)},
+        "mean_total_error_m": float(err.sum() / n_inc),
+        "mean_total_abs_error_m": float(np.abs(err).sum() / n_inc),
+    }
+
+
+def dof_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a - b`` per dof at the N_inc instants after t_0 (rows already on one grid)."""
+    return np.stack([a[q] - b[q] for q in timeseries.DOFS])[:, 1:]
+
+
 def compare(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
     """Indicators of run A (co-simulation) against run B (reference)."""
     a, b = Run.open(run_a), Run.open(run_b)
     _check_scenarios(a, b)
     ra, rb = _aligned(a, b)
-    err = np.stack([ra[q] - rb[q] for q in timeseries.DOFS])[:, 1:]  # N_inc instants after t_0
-    n_inc = err.shape[1]
+    err = dof_error(ra, rb)
     result: dict[str, Any] = {
         "run": str(a.path),
         "reference": str(b.path),
         "macro_step_s": a.summary.get("macro_step_s", a.step),
         "scheme": a.summary.get("scheme", a.summary.get("kind")),
-        "n_inc": n_inc,
-        "rmse_m": {q: float(np.sqrt(np.mean(e * e))) for q, e in zip(timeseries.DOFS, err, strict=True)},
-        "max_abs_error_m": {q: float(np.abs(e).max()) for q, e in zip(timeseries.DOFS, err, strict=True)},
-        "mean_total_error_m": float(err.sum() / n_inc),
-        "mean_total_abs_error_m": float(np.abs(err).sum() / n_inc),
+        "n_inc": err.shape[1],
+        **indicators(err),
         "energy_residual_J": float(a.summary.get("energy_residual_J", 0.0)) - float(b.summary.get("energy_residual_J", 0.0)),
+        "energy_residual_abs_J": energy_residual_abs(a.path),
         "mean_iterations": a.summary.get("mean_iterations"),
     }
+    return result
+
+
+def energy_residual_abs(run_dir: Path) -> float | None:
+    """Sum over the macro steps of |work on the robot - work as the workpiece saw it| (the signed
+    total cancels between steps); None without the run's iterations.npy (mono, a recording)."""
+    try:
+        its = np.load(run_dir / "iterations.npy", mmap_mode="r") if run_dir.is_dir() else None
+    except (OSError, ValueError):
+        return None
+    if its is None or "work_robot_J" not in (its.dtype.names or ()):
+        return None
+    return float(np.abs(np.asarray(its["work_robot_J"]) - np.asarray(its["work_workpiece_J"])).sum())
+
+
+def split(run: str | Path, reference: str | Path, converged: str | Path) -> dict[str, Any]:
+    """:func:`compare` of ``run`` against ``reference`` (mono at the run's micro step: the coupling
+    error), plus ``split``: per indicator the coupling error, the discretisation error of that mono
+    (against ``converged``, cosim reference) and the total error (run against ``converged``), all
+    on the run's instants, so that the signed errors add up: total = coupling + discretisation."""
+    result = compare(run, reference)
+    a, b, c = Run.open(run), Run.open(reference), Run.open(converged)
+    if c.summary.get("kind") != CONVERGED:
+        raise CompareError(f"{c.path}: not a converged reference (summary kind {c.summary.get('kind')!r}; "
+                           "expected the output of cosim reference)")
+    _check_scenarios(b, c)
+    ra, rb, rc = _aligned(a, b, c)
+    result["converged"] = str(c.path)
+    result["converged_error"] = c.summary.get("estimated_error")
+    result["split"] = {"coupling": indicators(dof_error(ra, rb)), "discretisation": indicators(dof_error(rb, rc)),
+                       "total": indicators(dof_error(ra, rc))}
     return result
 
 
@@ -138,8 +198,34 @@ def markdown(result: dict[str, Any]) -> str:
         "|---|---|",
         f"| mean total error, signed (eq. 2) [m] | {result['mean_total_error_m']:.3e} |",
         f"| mean total error, absolute [m] | {result['mean_total_abs_error_m']:.3e} |",
-        f"| interface energy residual [J] | {result['energy_residual_J']:.3e} |",
+        f"| interface energy residual, signed sum over the steps [J] | {result['energy_residual_J']:.3e} |",
     ]
+    if result.get("energy_residual_abs_J") is not None:
+        lines.append(f"| interface energy residual, sum of per-step absolute values [J] | "
+                     f"{result['energy_residual_abs_J']:.3e} |")
     if result.get("mean_iterations") is not None:
         lines.append(f"| mean iterations per macro step | {result['mean_iterations']:.3f} |")
+    if "split" in result:
+        lines += ["", split_markdown(result)]
+    return "\n".join(lines)
+
+
+def split_markdown(result: dict[str, Any]) -> str:
+    """The error split as one table: per dof RMSE (eq. 3) and max |e| (eq. 1), then eq. 2."""
+    sp, ref = result["split"], result.get("converged_error") or {}
+    lines = [f"Error split against the converged reference `{result['converged']}` (coupling: the run against "
+             "`" + result["reference"] + "`; discretisation: that reference against the converged one; total: the run "
+             "against the converged one)", "",
+             "| dof | coupling RMSE [m] | discretisation RMSE [m] | total RMSE [m] | coupling max [m] | "
+             "discretisation max [m] | total max [m] | converged reference's own RMSE [m] |",
+             "|---|---|---|---|---|---|---|---|"]
+    for q in timeseries.DOFS:
+        own = ref.get("rmse_m", {}).get(q)
+        lines.append(f"| {q[:-2]} | " + " | ".join(f"{sp[s]['rmse_m'][q]:.3e}" for s in SPLIT) + " | " +
+                     " | ".join(f"{sp[s]['max_abs_error_m'][q]:.3e}" for s in SPLIT) +
+                     f" | {'-' if own is None else f'{own:.1e}'} |")
+    for key, label in (("mean_total_error_m", "eq. 2 signed"), ("mean_total_abs_error_m", "eq. 2 absolute")):
+        own = ref.get(key)
+        lines.append(f"| {label} | " + " | ".join(f"{sp[s][key]:.3e}" for s in SPLIT) + " | | | | " +
+                     f"{'-' if own is None else f'{own:.1e}'} |")
     return "\n".join(lines)

@@ -175,28 +175,35 @@ class Monolithic:
 
 def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
         progress: Callable[[int, int], None] | None = None,
-        sink: Callable[[np.ndarray], None] | None = None, tally: MonoTally | None = None) -> MonoResult:
+        sink: Callable[[np.ndarray], None] | None = None, tally: MonoTally | None = None,
+        stride: int = 1) -> MonoResult:
     """Run the whole scenario, streaming ``timeseries.npy`` into ``out_dir`` (and every block of
     rows, in order, to ``sink``: the MCAP recording). A block is computed and written as one (a
-    signal meanwhile is raised after it); whatever stops the run, ``tally`` holds what is on disk."""
+    signal meanwhile is raised after it); whatever stops the run, ``tally`` holds what is on disk.
+    ``stride``: keep every stride-th row (a fine level of ``cosim reference`` on a coarser grid);
+    the peaks are over every step."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     tally = tally if tally is not None else MonoTally()
     mono = Monolithic(sc)
     total = sc.n_steps
+    if total % stride:
+        raise ValueError(f"{total} micro steps are not a whole number of strides of {stride}")
+    chunk = -(-chunk // stride) * stride
     buf = np.zeros((chunk, NCOLS))
     tally.start = time.perf_counter()
 
-    def put(block: np.ndarray) -> None:
-        writer.write(block)
-        tally.rows += len(block)
+    def put(block: np.ndarray, kept: np.ndarray) -> None:
+        writer.write(kept)
+        tally.rows += len(kept)
         if sink is not None:
             sink(block)
         np.maximum(tally.peaks, np.abs(block).max(axis=0), out=tally.peaks)
 
-    with TimeSeriesWriter(out_dir / "timeseries.npy", total + 1) as writer:
+    with TimeSeriesWriter(out_dir / "timeseries.npy", total // stride + 1) as writer:
         with interrupts.deferred():
-            put(mono.initial_row())
+            first = mono.initial_row()
+            put(first, first)
         done = 0
         while done < total:
             n = min(chunk, total - done)
@@ -205,7 +212,8 @@ def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
                 mono.advance(n, buf)
                 tally.compute_s += time.perf_counter() - t0
                 tally.misses = int(mono.misses[0])
-                put(buf[:n])
+                block = buf[:n]
+                put(block, block[stride - 1::stride] if stride > 1 else block)
             done += n
             if progress is not None:
                 progress(done, total)

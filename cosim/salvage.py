@@ -93,7 +93,8 @@ def _killed_summary(run_dir: Path, old: dict[str, Any], steps: int, rows: int) -
         n = len(its)
         result = harness.RunResult(n, 0.0, float(its["iterations"].mean()) if n else 0.0,
                                    int(its["iterations"].max()) if n else 0, int((its["converged"] == 0).sum()),
-                                   float((its["work_robot_J"] - its["work_workpiece_J"]).sum()))
+                                   float((its["work_robot_J"] - its["work_workpiece_J"]).sum()),
+                                   {str(k): v for k, v in (old.get("counters") or {}).items() if v is not None})
         summary.update(harness.summary(sc, result, kind))
         summary.pop("wall_time_s", None)  # unknown: the process left no word
     elif sc is not None:

@@ -86,6 +86,9 @@ SPEC: dict[str, dict[str, Field]] = {
         "duration_s": _f(0, 3600, "s", doc="simulated time"),
         "micro_step_s": _f(1e-8, 1e-3, "s", lo_open=False,
                            doc="fixed integration step of every subsystem and of the monolithic reference"),
+        "micro_steps_per_revolution": _int(0, 10**7, 0, doc="if > 0: the micro step is the spindle revolution over "
+                                            "this many (micro_step_s must lie within 10 % of it); 0: micro_step_s "
+                                            "as given"),
     },
     "robot": {
         "mass_kg": _f(0, 1e5, "kg", doc="robot point mass (half the tool mass is added to it)"),
@@ -305,13 +308,24 @@ def _cross_checks(d: dict[str, dict[str, Any]]) -> None:
                    f"at most the tool diameter tool.diameter_mm = {tool['diameter_mm']}")
     if tool["runout_offset_um"] * 1e-3 >= tool["diameter_mm"] / 2:
         raise _bad("tool.runout_offset_um", tool["runout_offset_um"], "an offset smaller than the tool radius")
+    per_rev = sc["micro_steps_per_revolution"]
+    if per_rev:
+        # a whole number of samples per revolution: the samples fall at the same tooth angles every
+        # revolution, so the sampling pattern has no beat below the spindle frequency
+        exact = 60.0 / (cut["spindle_speed_rpm"] * per_rev)
+        if abs(exact - sc["micro_step_s"]) > 0.1 * exact:
+            raise _bad("scenario.micro_steps_per_revolution", per_rev,
+                       f"a count whose micro step (60 / (cutting.spindle_speed_rpm * count) = {exact:.6g} s) lies "
+                       f"within 10 % of scenario.micro_step_s = {sc['micro_step_s']} (change both)")
+        sc["micro_step_s"] = exact
     micro = sc["micro_step_s"]
     if sc["duration_s"] < micro:
         raise _bad("scenario.duration_s", sc["duration_s"], f"at least one micro step ({micro} s)")
     macro = d["cosim"]["macro_step_s"]
     ratio = macro / micro
     if not math.isfinite(ratio) or round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9 * ratio:
-        raise _bad("cosim.macro_step_s", macro, f"a whole multiple of scenario.micro_step_s = {micro}")
+        raise _bad("cosim.macro_step_s", macro, f"a whole multiple of scenario.micro_step_s = {micro}" + (
+            f" (the revolution over scenario.micro_steps_per_revolution = {per_rev})" if per_rev else ""))
     _derived_checks(d)
 
 
@@ -336,8 +350,13 @@ def _derived_checks(d: dict[str, dict[str, Any]]) -> None:
         raise _bad("scenario.micro_step_s", micro, f"at least 4 micro steps per tooth pass (cutting.spindle_speed_rpm "
                    f"= {d['cutting']['spindle_speed_rpm']}, tool.flutes = {tool['flutes']} give {per_tooth:.3g})")
     # as workpiece_node.cutting.Cutter sizes its rings: two revolutions behind, the search's
-    # margin and one macro step ahead, rounded up to a power of two; x and y per slice and flute
-    ring = 2 ** math.ceil(math.log2(2 * per_tooth * tool["flutes"] + 68 + per_macro))
+    # window (search_window: the angle of twice the feed travel over them, plus twice the run-out,
+    # seen from the tool radius) and one macro step ahead, rounded up to a power of two; x and y
+    # per slice and flute
+    radius = tool["diameter_mm"] / 2
+    reach = 4 * tool["flutes"] * d["cutting"]["feed_per_tooth_mm"] + 2e-3 * tool["runout_offset_um"]
+    window = math.ceil(math.asin(min(1.0, reach / radius)) / (2 * math.pi) * per_tooth * tool["flutes"]) + 2
+    ring = 2 ** math.ceil(math.log2(2 * per_tooth * tool["flutes"] + window + 4 + per_macro))
     mb = 16 * tool["slices"] * tool["flutes"] * ring / 1e6
     if mb > MAX_HISTORY_MB:
         raise ScenarioError(f"tool.slices = {tool['slices']}, tool.flutes = {tool['flutes']}, "

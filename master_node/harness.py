@@ -14,7 +14,7 @@ import importlib
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +50,14 @@ class RunResult:
     max_iterations: int
     not_converged: int
     energy_residual_J: float
+    counters: dict[str, dict[str, int]]  # participant -> Participant.counters() at the end
+
+
+def chip_search_misses(counters: dict[str, dict[str, int] | None]) -> int | None:
+    """The run's chip-search misses from its participants' counters; None if one did not say."""
+    if any(c is None for c in counters.values()):
+        return None
+    return sum(c.get("chip_search_misses", 0) for c in counters.values() if c is not None)
 
 
 @dataclass
@@ -63,11 +71,12 @@ class Tally:
     max_iterations: int = 0
     not_converged: int = 0
     energy: float = 0.0
+    counters: dict[str, dict[str, int]] = field(default_factory=dict)  # participant -> its counters, at the end
 
     def result(self) -> RunResult:
         wall = time.perf_counter() - self.start if self.start else 0.0
         return RunResult(self.macro_steps, wall, self.sum_iterations / max(self.macro_steps, 1), self.max_iterations,
-                         self.not_converged, self.energy)
+                         self.not_converged, self.energy, self.counters)
 
 
 def summary(sc: Scenario, result: RunResult, kind: str) -> dict:
@@ -91,6 +100,8 @@ def summary(sc: Scenario, result: RunResult, kind: str) -> dict:
         "max_iterations": result.max_iterations,
         "not_converged_steps": result.not_converged,
         "energy_residual_J": result.energy_residual_J,
+        "chip_search_misses": chip_search_misses(dict(result.counters)),
+        "counters": result.counters,
         "timeseries": "timeseries.npy",
         "iterations": "iterations.npy",
     }
@@ -206,6 +217,7 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
         flush(n)
         if progress is not None:
             progress(total, total)
+    tally.counters = {p.name: p.counters() for p in (robot, workpiece)}
     for p in (robot, workpiece):
         p.close()
     return tally.result()

@@ -335,6 +335,9 @@ def _main(argv: list[str] | None) -> int:
         status, reason, code = "incomplete", "run complete, but " + "; ".join(i["why"] for i in incomplete), 1
     result = tally.result()
     summary = harness.summary(sc, result, "cosim-distributed")
+    # the participants' counters travel in their byes (None: a participant left without one)
+    counters = {n: None if b is None else b["counters"] for n, b in stats.items()}
+    summary.update(chip_search_misses=harness.chip_search_misses(counters), counters=counters)
     refused = {"master": dict(bus.refused)} | {n: b["refused"] for n, b in stats.items() if b and b.get("refused")}
     summary.update(rows=timeseries.count(out / timeseries.FILENAME), run=args.run, status=status, reason=reason,
                    total_wall_s=round(wall, 3), rejected=inbox.rejected, authenticated=bus.secret is not None,
@@ -347,6 +350,9 @@ def _main(argv: list[str] | None) -> int:
         code = 1
     if code == 0:
         log.info("run %s complete: %d macro steps in %.2f s", args.run, result.macro_steps, wall)
+        if summary["chip_search_misses"]:
+            log.warning("%d chip-search misses in the workpiece's geometry (summary.json chip_search_misses)",
+                        summary["chip_search_misses"])
     else:
         print(f"error: {reason}", file=sys.stderr)
     return code
