@@ -571,7 +571,7 @@ def test_mutual_tls_lets_in_only_a_node_with_a_certificate(tmp_path: Path, monke
 
 @pytest.mark.parametrize(("command", "env", "expected"), [
     (["robot"], {"COSIM_LEASE_S": "soon"}, "COSIM_LEASE_S = 'soon': expected seconds"),
-    (["workpiece"], {"COSIM_MODE": "broker"}, "COSIM_MODE) = 'broker': expected peer or client"),
+    (["workpiece"], {"COSIM_MODE": "broker"}, "COSIM_MODE = 'broker': expected peer or client"),
     (["robot"], {"COSIM_CONNECT": "router:7447"}, "COSIM_CONNECT = 'router:7447': expected a Zenoh endpoint"),
     (["robot"], {"COSIM_CONNECT": "tls/router:7447"}, "COSIM_TLS_CA unset"),
     (["robot"], {"COSIM_TLS_CA": "/nonexistent/ca.pem"}, "COSIM_TLS_CA = '/nonexistent/ca.pem': expected a readable"),

@@ -100,7 +100,7 @@ def test_full_disk_launch(tmp_path: Path) -> None:
 
 
 def _complete_mcap(path: Path) -> bool:
-    from cosim.recording import MAGIC
+    from cosim.mcapscan import MAGIC
 
     return path.exists() and path.read_bytes().endswith(MAGIC)
 
@@ -113,7 +113,9 @@ def test_read_only_output_is_refused_before_the_run(command: str, tmp_path: Path
         r = subprocess.run([PY, *args, str(SHORT), "--out", str(out), "--quiet"], capture_output=True, text=True,
                            timeout=120)
         assert r.returncode == 2, r.stderr
-        assert r.stderr.strip().splitlines() == [f"error: --out {out}: cannot write there (Read-only file system)"]
+        lines = r.stderr.strip().splitlines()  # made by prepare_out (cli) or probed by check_writable (master)
+        assert lines in ([f"error: --out {out}: cannot create it (Read-only file system)"],
+                         [f"error: --out {out}: cannot write there (Read-only file system)"]), lines
         assert not out.exists()
 
 
