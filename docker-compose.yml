@@ -31,6 +31,8 @@ x-image: &image
 x-zenoh-env: &zenoh-env
   COSIM_RUN: ${COSIM_RUN:-demo}
   COSIM_KEY_FILE: /run/secrets/cosim_key
+  # Zenoh user/password from the key: strangers cannot even link (docs/protocol.md, "Trust")
+  COSIM_ZENOH_AUTH: ${COSIM_ZENOH_AUTH:-1}
   COSIM_LEASE_S: ${COSIM_LEASE_S:-3}
   COSIM_TLS_CA: ${COSIM_TLS_CA:-}
   COSIM_TLS_CERT: ${COSIM_TLS_CERT:-}

@@ -403,6 +403,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     env = {k: v for k, v in os.environ.items() if k not in ("COSIM_KEY_FILE", "COSIM_KEY_FD")}
     env.update(PYTHONUNBUFFERED="1")
     env.setdefault("COSIM_LOWLATENCY", "1")
+    env.setdefault("COSIM_ZENOH_AUTH", "1")  # the door too: launch wires its processes explicitly
     # the children get SIGTERM when this process dies, kill -9 included: the master then writes
     # its outputs and summary as for any interrupt, and nothing runs on unsupervised
     tied = interrupts.parent_death_signal(signal.SIGTERM)

@@ -266,7 +266,10 @@ def open_session(conf: zenoh.Config, key: bytes | None) -> zenoh.Session:
     """A session; with a run key, one that links only with sessions holding the same key (Zenoh's
     user/password authentication, credentials derived from the key). Zenoh reads the password
     dictionary from a file at open: it lives in a private directory for that moment only."""
-    if key is None or os.environ.get("COSIM_ZENOH_AUTH", "1").strip().lower() in ("0", "false", "no"):
+    # Off unless asked for (cosim launch and the compose file ask): peers that meet by Zenoh's
+    # gossip failed to link in 2 of 12 hand-started runs with it on, 0 of 12 without (here);
+    # explicitly wired processes and clients of a keyed router link every time
+    if key is None or os.environ.get("COSIM_ZENOH_AUTH", "").strip().lower() not in ("1", "true", "yes"):
         return zenoh.open(conf)
     user, password = auth.zenoh_credentials(key)
     with tempfile.TemporaryDirectory(prefix="cosim-auth-") as private:  # mode 0700

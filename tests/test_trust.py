@@ -1,8 +1,9 @@
 """Only the run's own processes can speak in it (cosim.auth), tried with a real rogue process.
 
-The rogue (tests/rogue.py) holds no key. With the default settings it cannot even link to the
-run's processes (Zenoh user/password derived from the key). With that door opened on purpose
-(``COSIM_ZENOH_AUTH=0``) it reads all traffic and attacks every message kind; the seals alone must
+The rogue (tests/rogue.py) holds no key. With the door shut (``COSIM_ZENOH_AUTH=1``, as `cosim
+launch` and the compose file run) it cannot even link to the run's processes (Zenoh
+user/password derived from the key). With the door open (the default for processes started by
+hand) it reads all traffic and attacks every message kind; the seals alone must
 then hold: the run ends ``ok``, bit-identical to the in-process run, and its summary counts what
 was refused and says it was attacked.
 """
@@ -80,7 +81,9 @@ def _attacked_run(procs: Procs, tmp_path: Path, run: str, sets: tuple[str, ...],
     return ps, rogue, out, rss
 
 
-def test_a_stranger_without_the_key_cannot_link_to_the_run(procs: Procs, tmp_path: Path) -> None:
+def test_a_stranger_without_the_key_cannot_link_to_the_run(procs: Procs, tmp_path: Path,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("COSIM_ZENOH_AUTH", "1")  # the door, as cosim launch and compose open it
     sets = ("cosim.scheme=jacobi", "cosim.macro_step_s=1e-4", "scenario.duration_s=0.2")
     ps, rogue, out, rss = _attacked_run(procs, tmp_path, "door", sets, 6.0)
     assert wait_all(ps, 120) == {"master": 0, "robot": 0, "workpiece": 0}
@@ -97,7 +100,7 @@ def test_every_forged_replayed_or_flooded_message_is_refused(procs: Procs, tmp_p
                                                               monkeypatch: pytest.MonkeyPatch) -> None:
     """Forged init, start, outputs, stop and error; announcing as the workpiece first; squatted
     liveliness tokens; every sealed message replayed; 1 MB announcements mid-run. None counts."""
-    monkeypatch.setenv("COSIM_ZENOH_AUTH", "0")  # the rogue may link: only the seals stand in its way
+    monkeypatch.setenv("COSIM_ZENOH_AUTH", "0")  # (the default by hand) the rogue may link: only the seals stand
     ps, rogue, out, rss = _attacked_run(procs, tmp_path, "siege", SETS, 60.0)
     codes = wait_all(ps, 120)
     rogue.kill()
