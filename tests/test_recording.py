@@ -218,9 +218,10 @@ def test_kill_9_of_the_master_then_recover_keeps_every_complete_chunk(victims: s
                                    "cosim.macro_step_s=1e-5", "--set", "cosim.scheme=gauss-seidel"], env=env,
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         procs.append(master)
-        for role in ("robot", "workpiece"):
-            procs.append(subprocess.Popen([PY, "-m", f"{role}_node", "--run", "km", "--connect", endpoint], env=env,
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        own = f"tcp/127.0.0.1:{free_port()}"  # the participants wired to each other, as cosim launch does
+        for role, wire in (("robot", ["--listen", own]), ("workpiece", ["--connect", own])):
+            procs.append(subprocess.Popen([PY, "-m", f"{role}_node", "--run", "km", "--connect", endpoint, *wire],
+                                          env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                           start_new_session=True))
         deadline = time.monotonic() + 120
         while not mcap.exists() or mcap.stat().st_size < 1_500_000:
