@@ -18,6 +18,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -152,6 +153,23 @@ def schemes_vs_floor(reps: int, duration: float, n_floor: int) -> dict:
     return {"floor_us_per_step": floor_us, "rows": rows, "floor_runs": floors}
 
 
+def remeasure(out: Path, part: str, measure: Callable[[], object], note: Callable[[str], str],
+              replace: bool = False, lowlatency: bool = True) -> int:
+    """One part of an existing results file measured again; its command says so (``note`` of the
+    day, appended to the command, or in its place with ``replace``)."""
+    if lowlatency:
+        os.environ.setdefault("COSIM_LOWLATENCY", "1")
+    res = json.loads(out.read_text(encoding="utf-8"))
+    res[part] = measure()
+    res[f"{part}_date"] = datetime.now(UTC).isoformat()
+    day = res[f"{part}_date"][:10]
+    res["command"] = note(day) if replace else res["command"] + note(day)
+    res["markdown"] = table(res)
+    print(res["markdown"])
+    out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a tenth of the simulated time everywhere (smoke run)")
@@ -168,46 +186,19 @@ def main() -> int:
                     help="re-measure the cost of authentication only, into the existing --out file")
     args = ap.parse_args()
     if args.only_auth:
-        os.environ.setdefault("COSIM_LOWLATENCY", "1")
-        res = json.loads(args.out.read_text(encoding="utf-8"))
-        res["auth"] = auth_cost(args.repeats, 2.0)
-        res["auth_date"] = datetime.now(UTC).isoformat()
-        res["command"] += f"; authentication cost measured with --only-auth --repeats {args.repeats} on " \
-                          f"{res['auth_date'][:10]}"
-        res["markdown"] = table(res)
-        print(res["markdown"])
-        args.out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
-        return 0
+        return remeasure(args.out, "auth", lambda: auth_cost(args.repeats, 2.0),
+                         lambda day: f"; authentication cost measured with --only-auth --repeats {args.repeats} on {day}")
     if args.only_floor:
-        os.environ.setdefault("COSIM_LOWLATENCY", "1")
-        res = json.loads(args.out.read_text(encoding="utf-8"))
-        res["vs_floor"] = schemes_vs_floor(3, 5.0, 20000)
-        res["vs_floor_date"] = datetime.now(UTC).isoformat()
-        res["command"] += f"; schemes beside the floor re-measured with --only-floor on {res['vs_floor_date'][:10]}"
-        res["markdown"] = table(res)
-        print(res["markdown"])
-        args.out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
-        return 0
+        return remeasure(args.out, "vs_floor", lambda: schemes_vs_floor(3, 5.0, 20000),
+                         lambda day: f"; schemes beside the floor re-measured with --only-floor on {day}")
     if args.only_targets:
-        os.environ.setdefault("COSIM_LOWLATENCY", "1")
-        res = json.loads(args.out.read_text(encoding="utf-8"))
-        res["targets"] = targets(False)
-        res["targets_date"] = datetime.now(UTC).isoformat()
-        res["command"] = f"python bench/bench.py, targets re-measured with --only-targets on {res['targets_date'][:10]}"
-        res["markdown"] = table(res)
-        print(res["markdown"])
-        args.out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
-        return 0
+        return remeasure(args.out, "targets", lambda: targets(False),
+                         lambda day: f"python bench/bench.py, targets re-measured with --only-targets on {day}",
+                         replace=True)
     if args.only_overheads:
-        res = json.loads(args.out.read_text(encoding="utf-8"))
-        res["overheads"] = overheads(args.repeats, 0.45)
-        res["overheads_date"] = datetime.now(UTC).isoformat()
-        res["command"] = "python bench/bench.py, overheads re-measured with --only-overheads --repeats " \
-                         f"{args.repeats} on {res['overheads_date'][:10]}"
-        res["markdown"] = table(res)
-        print(res["markdown"])
-        args.out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
-        return 0
+        return remeasure(args.out, "overheads", lambda: overheads(args.repeats, 0.45),
+                         lambda day: f"python bench/bench.py, overheads re-measured with --only-overheads --repeats "
+                                     f"{args.repeats} on {day}", replace=True, lowlatency=False)
     scale = 0.1 if args.quick else 1.0
     started = time.perf_counter()
     res: dict = {"date": datetime.now(UTC).isoformat(), "cpu": cpu_model(), "quick": args.quick,

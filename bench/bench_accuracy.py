@@ -31,7 +31,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cosim import monolithic, reference, scenario, timeseries  # noqa: E402
-from workpiece_node.cutting import P_SEARCH  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
 SHORT = ROOT / "scenarios" / "short.toml"
@@ -96,18 +95,6 @@ def bench_levels(tmp: Path) -> dict:
             "extrapolations": extrapolations}
 
 
-def _misses(sc: scenario.Scenario, window: int) -> int:
-    mono = monolithic.Monolithic(sc)
-    mono.cutter.params[P_SEARCH] = window
-    out = np.zeros((8192, monolithic.NCOLS))
-    done = 0
-    while done < sc.n_steps:
-        n = min(len(out), sc.n_steps - done)
-        mono.advance(n, out)
-        done += n
-    return int(mono.misses[0])
-
-
 def bench_search() -> list[dict]:
     rows = []
     for path, dt in ((PAPER, 1e-5), (SHORT, 1e-5), (ROOT / "scenarios" / "light_spindle.toml", 1e-5),
@@ -115,12 +102,12 @@ def bench_search() -> list[dict]:
         sc = scenario.load(path, [f"scenario.micro_step_s={dt!r}", f"cosim.macro_step_s={dt!r}"])
         computed = monolithic.Monolithic(sc).cutter.search
         lo, hi = 1, computed
-        if _misses(sc, computed):
+        if monolithic.search_misses(sc, computed):
             rows.append({"scenario": path.name, "micro_step_s": dt, "computed": computed, "needed": None})
             continue
         while lo < hi:  # smallest window without a miss
             mid = (lo + hi) // 2
-            lo, hi = (lo, mid) if _misses(sc, mid) == 0 else (mid + 1, hi)
+            lo, hi = (lo, mid) if monolithic.search_misses(sc, mid) == 0 else (mid + 1, hi)
         rows.append({"scenario": path.name, "micro_step_s": dt, "computed": computed, "needed": lo})
         print(f"search window {path.name} at {dt:g} s: computed {computed}, smallest without a miss {lo}")
     return rows

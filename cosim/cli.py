@@ -380,9 +380,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
     # the run's key: the user's (COSIM_KEY_FILE, to let other processes join), else a new one
     # per run, handed to each child through a pipe of its own (never argv, env or a file)
-    key = auth.load(dict(os.environ, COSIM_INSECURE=os.environ.get("COSIM_INSECURE") or "1"))
-    if key is None and os.environ.get("COSIM_INSECURE", "").strip().lower() not in ("1", "true", "yes"):
-        key = auth.new_key()
+    insecure = os.environ.get("COSIM_INSECURE", "").strip().lower() in ("1", "true", "yes")
+    key = auth.load() if os.environ.get("COSIM_KEY_FILE", "").strip() else None if insecure else auth.new_key()
     run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = Path(args.out)

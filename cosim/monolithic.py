@@ -27,7 +27,7 @@ from cosim.scenario import Scenario
 from cosim.timeseries import DTYPE, NAMES, TimeSeriesWriter
 from robot_node.model import RobotParams, base_motion, robot_accel
 from robot_node.model import initial_state as robot_initial
-from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, Cutter, commit_tips, cutting_force
+from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, P_SEARCH, Cutter, commit_tips, cutting_force
 from workpiece_node.model import (
     S_FC,
     S_VT,
@@ -171,6 +171,21 @@ class Monolithic:
         monolithic_advance(self.rs, self.ws, self.step, n, self.dt, r.mass, r.stiffness, r.damping, r.trajectory,
                            *w.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs, self.fc, self.misses, out)
         self.step += n
+
+
+def search_misses(sc: Scenario, window: int | None = None, chunk: int = 8192) -> int:
+    """The chip-crossing misses of the whole scenario, stepped without output; ``window``: the
+    search window in samples instead of the one sized from the geometry (to show what a window misses)."""
+    mono = Monolithic(sc)
+    if window is not None:
+        mono.cutter.params[P_SEARCH] = window
+    out = np.zeros((chunk, NCOLS))
+    done = 0
+    while done < sc.n_steps:
+        n = min(chunk, sc.n_steps - done)
+        mono.advance(n, out)
+        done += n
+    return int(mono.misses[0])
 
 
 def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from cosim import monolithic, scenario
 from master_node import harness
 from workpiece_node.cutting import P_SEARCH
@@ -19,27 +17,14 @@ SETS = [f"scenario.micro_step_s={FINE}", "scenario.duration_s=0.17", "cosim.sche
         "cosim.macro_step_s=1e-4"]
 
 
-def _mono_misses(sc: scenario.Scenario, window: int | None = None) -> int:
-    mono = monolithic.Monolithic(sc)
-    if window is not None:
-        mono.cutter.params[P_SEARCH] = window
-    out = np.zeros((8192, monolithic.NCOLS))
-    done = 0
-    while done < sc.n_steps:
-        n = min(len(out), sc.n_steps - done)
-        mono.advance(n, out)
-        done += n
-    return int(mono.misses[0])
-
-
 def test_no_misses_at_a_fine_micro_step_where_the_fixed_search_missed() -> None:
     """At 1.25e-6 s a pass two revolutions back lies ~70 samples from where the spindle angle
     puts it; the old fixed 64-sample search missed it, the geometry-sized one does not."""
     sc = scenario.load(SHORT, SETS)
     mono = monolithic.Monolithic(sc)
     assert mono.cutter.search > 64
-    assert _mono_misses(sc) == 0
-    assert _mono_misses(sc, 64) > 0  # the test bites: the old constant misses here
+    assert monolithic.search_misses(sc) == 0
+    assert monolithic.search_misses(sc, 64) > 0  # the test bites: the old constant misses here
 
 
 def test_cosimulation_counts_misses_over_accepted_steps(tmp_path: Path) -> None:
@@ -56,5 +41,5 @@ def test_cosimulation_counts_misses_over_accepted_steps(tmp_path: Path) -> None:
     summary = harness.summary(coarse, result, "cosim-inprocess")
     misses = summary["chip_search_misses"]
     assert summary["counters"]["workpiece"]["chip_search_misses"] == misses
-    mono = _mono_misses(coarse, 6)
+    mono = monolithic.search_misses(coarse, 6)
     assert mono > 0 and abs(misses - mono) <= 0.01 * mono, (misses, mono)
