@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cosim import acceleration
+from cosim.jit import njit
 from cosim.participant import Participant, Port, port_size
 from cosim.scenario import Scenario
 
@@ -108,6 +109,41 @@ def _check_ports(a: Participant, b: Participant) -> None:
             raise CouplingError(f"{src.name} micro step {src.micro_step} differs from {dst.name} {dst.micro_step}")
 
 
+@njit(cache=True, error_model="numpy")  # x / 0 gives inf or NaN, as in numpy, not an exception
+def port_residuals(out: np.ndarray, offset: int, y: np.ndarray, ref: np.ndarray, tol: np.ndarray, rel: float,
+                   starts: np.ndarray) -> float:  # pragma: no cover (compiled)
+    """``out[offset + j]``: the largest |y - ref| / (tol + rel |y|) over the components of output
+    port j (ports begin at ``starts``); returns the largest of them. A NaN anywhere gives NaN, as
+    numpy's ``maximum`` does: the same numbers, in the same order of operations, as
+    ``np.maximum.reduceat(np.abs(y - ref) / (tol + rel * np.abs(y)), starts)`` in one call instead
+    of eight (this runs on the critical path of every iteration, in every copy of the algorithm)."""
+    n = y.shape[0]
+    m = starts.shape[0]
+    worst = 0.0
+    for j in range(m):
+        lo = starts[j]
+        hi = starts[j + 1] if j + 1 < m else n
+        r = abs(y[lo] - ref[lo]) / (tol[lo] + rel * abs(y[lo]))
+        for i in range(lo + 1, hi):
+            v = abs(y[i] - ref[i]) / (tol[i] + rel * abs(y[i]))
+            if r == r and (v != v or v > r):
+                r = v
+        out[offset + j] = r
+        if worst == worst and (r != r or r > worst):
+            worst = r
+    return worst
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) the kernel before stepping: not inside a step's deadline."""
+    port_residuals(np.zeros(1), 0, np.zeros(1), np.zeros(1), np.ones(1), 0.0, np.zeros(1, np.int64))
+
+
+def worse(a: float, b: float) -> float:
+    """The larger of two residuals, NaN if either is (Python's ``max`` would drop a NaN in front)."""
+    return a if (a != a or a > b) else b
+
+
 class Master:
     """Base: owns simulated time (``step``, in micro steps) and the output histories."""
 
@@ -120,7 +156,7 @@ class Master:
         self.step = 0
         self.history: dict[str, deque[np.ndarray]] = {robot.name: deque(maxlen=3), workpiece.name: deque(maxlen=3)}
         self.tolerance = {p.name: self._tol_vector(p) for p in (robot, workpiece)}
-        self._port_starts = {p.name: np.cumsum([0] + [port.size for port in p.outputs[:-1]])
+        self._port_starts = {p.name: np.cumsum([0] + [port.size for port in p.outputs[:-1]]).astype(np.int64)
                              for p in (robot, workpiece)}
         self.not_converged = 0
         # what a non-iterative step reports: one pass, nothing measured (read-only)
@@ -150,12 +186,11 @@ class Master:
         other = self.workpiece if p is self.robot else self.robot
         return extrapolation_coeffs(self.history[other.name], self.cfg.extrapolation)
 
-    def _signal_residual(self, p: Participant, change: np.ndarray, value: np.ndarray) -> np.ndarray:
-        """Per output port of p: max over components of |change| / (abs_tol + rel_tol |value|)."""
-        ratio = np.abs(change) / (self.tolerance[p.name] + self.cfg.rel_tol * np.abs(value))
-        # one call for every port (max is exact, NaN propagates as with a slice's max): this runs
-        # on the critical path of every iteration, in every participant's copy
-        return np.maximum.reduceat(ratio, self._port_starts[p.name]) if ratio.size else ratio
+    def _residual(self, out: np.ndarray, offset: int, p: Participant, y: np.ndarray, ref: np.ndarray) -> float:
+        """Per output port of p, into ``out[offset:]``: max over components of |y - ref| / (abs_tol +
+        rel_tol |y|) (:func:`port_residuals`); returns the largest."""
+        return float(port_residuals(out, offset, y, ref, self.tolerance[p.name], self.cfg.rel_tol,
+                                    self._port_starts[p.name]))
 
     def _not_converged(self, k: int, residual: np.ndarray) -> None:
         self.not_converged += 1
@@ -212,23 +247,25 @@ class Iterative(Master):
         start_second = self.latest(second)
         start_first = self.latest(first)
         y1_prev: np.ndarray | None = None
-        residual = np.full(len(first.outputs) + len(second.outputs), np.inf)
+        n_first = len(first.outputs)
+        n_ports = n_first + len(second.outputs)
+        residual = np.full(n_ports, np.inf)
         converged = False
         k = 0
         while True:
             y1 = first.step(self.step, n, coeffs)
             y2 = second.step(self.step, n, interpolation_coeffs(start_first, y1))
             k += 1
-            res_x = self._signal_residual(second, y2 - x, y2)
-            res_y = (self._signal_residual(first, y1 - y1_prev, y1) if y1_prev is not None
-                     else np.zeros(len(first.outputs)))
-            residual = np.concatenate([res_y, res_x])
-            if residual.max() <= 1.0:
+            residual = np.zeros(n_ports)  # (first's ports, second's): kept in the step's stats
+            worst = self._residual(residual, n_first, second, y2, x)
+            if y1_prev is not None:
+                worst = worse(self._residual(residual, 0, first, y1, y1_prev), worst)
+            if worst <= 1.0:
                 converged = True
                 break
             if k >= cfg.max_iterations:
                 break
-            if not np.all(np.isfinite(residual)):
+            if not math.isfinite(worst):  # the largest is finite only if all are
                 break
             x = self.acc.update(x, y2)
             y1_prev = y1
@@ -264,7 +301,9 @@ class ParallelIterative(Master):
         c_b = self._inputs_extrapolated(b)
         x = np.concatenate([c_b.sum(axis=0), c_a.sum(axis=0)])  # predictions of (a's, b's) outputs at s = 1
         start_a, start_b = self.latest(a), self.latest(b)
-        residual = np.full(len(a.outputs) + len(b.outputs), np.inf)
+        n_a = len(a.outputs)
+        n_ports = n_a + len(b.outputs)
+        residual = np.full(n_ports, np.inf)
         converged = False
         k = 0
         while True:
@@ -274,12 +313,13 @@ class ParallelIterative(Master):
             y_b = b.end_step()
             k += 1
             y = np.concatenate([y_a, y_b])
-            residual = np.concatenate([self._signal_residual(a, y_a - x[:self.split], y_a),
-                                       self._signal_residual(b, y_b - x[self.split:], y_b)])
-            if residual.max() <= 1.0:
+            residual = np.empty(n_ports)
+            worst = worse(self._residual(residual, 0, a, y_a, x[:self.split]),
+                          self._residual(residual, n_a, b, y_b, x[self.split:]))
+            if worst <= 1.0:
                 converged = True
                 break
-            if k >= cfg.max_iterations or not np.all(np.isfinite(residual)):
+            if k >= cfg.max_iterations or not math.isfinite(worst):
                 break
             x = self.acc.update(x, y)
             a.restore()
@@ -293,6 +333,8 @@ class ParallelIterative(Master):
 
 
 def make(robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> Master:
+    if cfg.scheme in ("iterative", "parallel-iterative"):
+        warm_up()
     cls = {"jacobi": Jacobi, "gauss-seidel": GaussSeidel, "iterative": Iterative,
            "parallel-iterative": ParallelIterative}[cfg.scheme]
     return cls(robot, workpiece, cfg)

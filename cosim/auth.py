@@ -128,18 +128,18 @@ class _Keyed:
     def __init__(self, key: bytes, limit: int) -> None:
         self._key = key
         self._limit = limit
-        self._bases: dict[bytes, Any] = {}
+        self._bases: dict[str, Any] = {}
 
-    def mac(self, key_expr: bytes, header: bytes, payload: bytes) -> bytes:
+    def mac(self, key_expr: str, header: bytes, payload: bytes) -> bytes:
         base = self._bases.get(key_expr)
         if base is None:
-            base = _mac(self._key, b"cosim-seal", key_expr + b"\0")
+            base = _mac(self._key, b"cosim-seal", key_expr.encode() + b"\0")
             if len(self._bases) < self._limit:
                 self._bases[key_expr] = base
         h = base.copy()
         h.update(header)
         h.update(payload)
-        return bytes(h.digest())
+        return h.digest()  # type: ignore[no-any-return]
 
 
 class Sealer:
@@ -148,9 +148,9 @@ class Sealer:
     def __init__(self, key: bytes) -> None:
         self._macs = _Keyed(key, MAX_SENDERS)
         self.sender_id = secrets.token_bytes(8)
-        self._seqs: dict[bytes, itertools.count[int]] = {}
+        self._seqs: dict[str, itertools.count[int]] = {}
 
-    def seal(self, key_expr: bytes, payload: bytes) -> bytes:
+    def seal(self, key_expr: str, payload: bytes) -> bytes:
         seqs = self._seqs.get(key_expr) or self._seqs.setdefault(key_expr, itertools.count(1))
         header = _HEADER.pack(_VERSION, self.sender_id, next(seqs), time.time_ns())  # next(): atomic under the GIL
         return header + self._macs.mac(key_expr, header, payload)
@@ -184,7 +184,7 @@ class Opener:
         if seal is None or len(seal) != SEAL_BYTES:
             return ("no seal (sent without the run key)" if seal is None else "malformed seal"), []
         header, mac = seal[:_HEADER.size], seal[_HEADER.size:]
-        if not hmac.compare_digest(mac, self._macs.mac(key_expr.encode(), header, payload)):
+        if not hmac.compare_digest(mac, self._macs.mac(key_expr, header, payload)):
             return "bad MAC (not sealed with the run key, or altered)", []
         version, sender, seq, sent_ns = _HEADER.unpack(header)
         if version != _VERSION:
@@ -200,6 +200,9 @@ class Opener:
                 if len(self._slots) >= MAX_SENDERS:
                     return "too many senders", []
                 slot = self._slots[(sender, key_expr)] = _Slot()
+            if seq == slot.next and not slot.held:  # the usual case: the next one, nothing held back
+                slot.next = seq + 1
+                return None, [payload]
             if seq < slot.next or seq in slot.held:
                 return "seen before (a replay)", []
             slot.held[seq] = payload

@@ -327,18 +327,19 @@ class Bus:
     def _accept(self, sample: Any) -> list[bytes]:
         """The payloads due with this sample of the run: usually just its own; none (counted) if the
         run's key does not open it; more if it completes a sender's sequence (cosim.auth.Opener)."""
-        key = str(sample.key_expr)
-        size = len(sample.payload)
+        payload = sample.payload
+        size = len(payload)
         if size > MAX_MESSAGE_BYTES:
-            self._refuse(key, f"{size} bytes, more than {MAX_MESSAGE_BYTES}")
+            self._refuse(str(sample.key_expr), f"{size} bytes, more than {MAX_MESSAGE_BYTES}")
             return []
         if self._opener is None:
-            return [bytes(sample.payload.to_bytes())]
+            return [payload.to_bytes()]
         att = sample.attachment
+        key = str(sample.key_expr)
         if att is None:  # refused before its payload is copied: a flood costs no memory
             self._refuse(key, "no seal (sent without the run key)")
             return []
-        why, due = self._opener.open(key, bytes(sample.payload.to_bytes()), bytes(att.to_bytes()))
+        why, due = self._opener.open(key, payload.to_bytes(), att.to_bytes())
         if why is not None:
             self._refuse(key, why)
         return due
@@ -358,7 +359,7 @@ class Bus:
     def put(self, key: str, payload: bytes) -> None:
         pub = self._publisher(key, True)
         if self._sealer is not None:
-            pub.put(payload, attachment=self._sealer.seal(key.encode(), payload))
+            pub.put(payload, attachment=self._sealer.seal(key, payload))
         else:
             pub.put(payload)
         for tap in self.taps:
@@ -372,8 +373,8 @@ class Bus:
             return lambda payload: self.put(key, payload)
         if self._sealer is None:
             return pub.put  # type: ignore[no-any-return]
-        seal, key_bytes, put = self._sealer.seal, key.encode(), pub.put
-        return lambda payload: put(payload, attachment=seal(key_bytes, payload))
+        seal, put = self._sealer.seal, pub.put
+        return lambda payload: put(payload, attachment=seal(key, payload))
 
     def receiver(self, key: str, capacity: int = 1024) -> Receiver:
         """Polled subscriber of other processes' messages. Declare it well before the first
