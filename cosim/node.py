@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim import auth, codec
+from cosim import algorithms, auth, codec
 from cosim.algorithms import CouplingError
 from cosim.dataplane import Control, Ended, PeerLostError, Stepper
 from cosim.participant import Participant
@@ -55,6 +55,9 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
     log = log or logging.getLogger(f"cosim.{name}")
     run = bus.run
     instance = uuid.uuid4().hex[:12]
+    # numba's first call in a process costs ~0.3 s (its type system, then the cached kernel): pay
+    # it now, while the master starts, not between init and ready (the other waits on it)
+    algorithms.warm_up()
     remind = Reminder(log.info)
     start_master = f"start `cosim master SCENARIO --out DIR --run {run}` (or a router) there"
     # the duplicate check below only sees the network once the session has joined it
@@ -226,8 +229,15 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
             stats["refused"] = bus.refused_total
             stats["counters"] = model.counters()
             bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
-            # give the bye time to leave before the session (and the token) closes
-            time.sleep(0.2)
+            # give the bye time to leave before the session (and the token) closes: the master
+            # closes its session once it holds every bye, so its token leaving says it arrived
+            left_by = time.monotonic() + 0.2
+            while (left := left_by - time.monotonic()) > 0:
+                try:
+                    if inbox.get(timeout=left)[0] == "master-lost":
+                        break
+                except queue.Empty:
+                    break
             log.info("stop (%s): %s", stop.status, stop.reason)
             return EXIT_OK if stop.status == "ok" else EXIT_FAILED
         if kind in ("init", "start"):

@@ -32,7 +32,7 @@ import time
 import uuid
 from pathlib import Path
 
-from cosim import auth, codec, interrupts, timeseries
+from cosim import algorithms, auth, codec, interrupts, timeseries
 from cosim.algorithms import CouplingError
 from cosim.extras import missing
 from cosim.observer import Feed
@@ -275,6 +275,8 @@ def _main(argv: list[str] | None) -> int:
     try:
         bus.token("master", uuid.uuid4().hex[:12])
         reach = endpoints(args.connect, "COSIM_CONNECT") or endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
+        if sc["cosim"]["scheme"] in ("iterative", "parallel-iterative"):
+            algorithms.warm_up()  # numba's first call (~0.3 s) while the participants start, not after
         announced = collect(bus, args.init_timeout, reach[0])
         router = router_answers(bus, 1.0)
         # participants on this host: hung when they get no CPU time for the step timeout, and
