@@ -38,13 +38,16 @@ def hogs() -> Iterator[list[subprocess.Popen[bytes]]]:
             p.wait(timeout=10)
 
 
+@pytest.mark.timeout(1500)
 def test_a_healthy_run_under_load_8_is_not_aborted(hogs: list[subprocess.Popen[bytes]], tmp_path: Path) -> None:
+    # 15,000 macro steps, through the entry into the cut (t = 0.13 s): 45,000 took longer than the
+    # suite's 600 s timeout under 8 hogs (every receive then waits for a hog's time slice)
     out = tmp_path / "run"
     t0 = time.monotonic()
     proc = subprocess.run([PY, "-m", "cosim.cli", "launch", SHORT, "--out", str(out), "--quiet", "--no-record",
-                           "--set", "cosim.macro_step_s=1e-5", "--set", "scenario.duration_s=0.45"],
-                          capture_output=True, text=True, timeout=1800)
-    print(f"\nlaunch, short scenario, 45000 macro steps, {HOGS} hogs: exit {proc.returncode} in "
+                           "--set", "cosim.macro_step_s=1e-5", "--set", "scenario.duration_s=0.15"],
+                          capture_output=True, text=True, timeout=1400)
+    print(f"\nlaunch, short scenario, 15000 macro steps, {HOGS} hogs: exit {proc.returncode} in "
           f"{time.monotonic() - t0:.1f} s, load {os.getloadavg()[0]:.1f}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((out / "summary.json").read_text())["status"] == "ok"
