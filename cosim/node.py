@@ -22,6 +22,7 @@ already taken is rejected, counted, and logged once per kind; it never changes t
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -33,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from cosim import algorithms, auth, codec
+from cosim import algorithms, auth, codec, interrupts
 from cosim.algorithms import CouplingError
 from cosim.dataplane import Control, Ended, PeerLostError, Stepper
 from cosim.participant import Participant
@@ -52,9 +53,23 @@ def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus:
     """Run the participant side of the protocol until the run ends; returns the exit code.
     ``template`` is the participant class (its ports and columns are announced before the model
     exists); ``endpoint``: where this process looks for the master, named while it waits."""
-    log = log or logging.getLogger(f"cosim.{name}")
-    run = bus.run
     instance = uuid.uuid4().hex[:12]
+    try:
+        return _serve(factory, name, role, bus, template, init_timeout_s, idle_timeout_s,
+                      log or logging.getLogger(f"cosim.{name}"), endpoint, instance)
+    except KeyboardInterrupt as exc:
+        # say why before the token leaves: the master then names the signal, not a lost participant
+        why = exc.reason if isinstance(exc, interrupts.Interrupted) else "interrupted"
+        with contextlib.suppress(Exception):
+            bus.publish(name, Error(run=bus.run, name=name, instance=instance, step=None, message=why, blame=None))
+            time.sleep(0.1)
+        raise
+
+
+def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus: Bus,
+           template: type[Participant], init_timeout_s: float, idle_timeout_s: float, log: logging.Logger,
+           endpoint: str, instance: str) -> int:
+    run = bus.run
     # numba's first call in a process costs ~0.3 s (its type system, then the cached kernel): pay
     # it now, while the master starts, not between init and ready (the other waits on it)
     algorithms.warm_up()

@@ -138,7 +138,8 @@ def test_launch_stopped_by_a_signal_keeps_its_rows(target: str, sig: int, status
         else:
             assert code == 128 + sig
     else:
-        assert code == 1 and "robot" in summary["reason"], summary["reason"]
+        # the participant said why before it left: the master names the signal, not a lost token
+        assert code == 1 and "robot" in summary["reason"] and "SIGTERM" in summary["reason"], summary["reason"]
     assert_no_traceback(c, out)
     if target == "group" and sig == signal.SIGINT:  # what an interrupted run left is a run directory
         compare = subprocess.run([PY, "-m", "cosim.cli", "compare", str(out), str(out), "--json",
