@@ -30,7 +30,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from cosim import monolithic, reference, scenario, timeseries  # noqa: E402
+from cosim import scenario, timeseries  # noqa: E402
+from cosim.tools import monolithic, reference  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
 SHORT = ROOT / "scenarios" / "short.toml"

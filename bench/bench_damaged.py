@@ -1,6 +1,6 @@
 """``cosim recover`` on damaged copies of a recording: N bytes flipped at seeded offsets, a zeroed
 64 KiB block in the middle, a cut in the middle; what it saved and dropped, how long it took, and
-how long the reading alone takes (``cosim.mcapscan`` over every message, best of 3, in process).
+how long the reading alone takes (``cosim.tools.mcapscan`` over every message, best of 3, in process).
 
     python bench/bench_damaged.py RUN.mcap [--flips 1,10,100,1000] [--seed 0]
 
@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cosim.mcapscan import McapScan  # noqa: E402
+from cosim.tools.mcapscan import McapScan  # noqa: E402
 
 
 def variants(data: bytes, flips: list[int], seed: int) -> dict[str, bytes]:

@@ -23,6 +23,9 @@ import time
 from collections.abc import Iterator
 from typing import BinaryIO
 
+# Where a live view sends its picture (``--rerun KIND ...``): the master checks the kind before it
+# starts a view process, which needs the view extra the master itself runs without.
+RERUN_SINKS = ("spawn", "connect", "save", "serve")
 FRAME = struct.Struct("<HIqq")
 log = logging.getLogger("cosim.observer")
 

@@ -16,7 +16,7 @@ import numpy as np
 from mcap.reader import make_reader
 
 from cosim import codec
-from cosim.recording import message_kind
+from cosim.tools.recording import message_kind
 
 
 class CheckError(Exception):

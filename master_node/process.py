@@ -35,7 +35,7 @@ from pathlib import Path
 from cosim import algorithms, auth, codec, interrupts, timeseries
 from cosim.algorithms import CouplingError
 from cosim.extras import missing
-from cosim.observer import Feed
+from cosim.observer import RERUN_SINKS, Feed
 from cosim.progress import Progress, Reminder
 from cosim.rundir import OutputError, begin, check_writable, check_writable_file, finish, prepare_out, storage_reason
 from cosim.scenario import ScenarioError, load
@@ -246,10 +246,8 @@ def _main(argv: list[str] | None) -> int:
                               output=args.record))
     if args.rerun:
         problem = missing("rerun")  # the view extra: a node image runs without it
-        if problem is None:
-            from cosim.liveview import SINKS
-
-            problem = None if args.rerun[0] in SINKS else f"expected one of {', '.join(SINKS)}"
+        if problem is None and args.rerun[0] not in RERUN_SINKS:
+            problem = f"expected one of {', '.join(RERUN_SINKS)}"
         if args.reference and not Path(args.reference).exists():
             problem = f"--reference {args.reference}: no such run directory or recording"
         if problem:

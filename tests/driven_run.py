@@ -15,9 +15,9 @@ import numpy as np
 
 from cosim import codec, records
 from cosim.participant import port_size
-from cosim.recording import open_log
 from cosim.scenario import Scenario, load
 from cosim.timeseries import DTYPE, INDEX, NAMES
+from cosim.tools.recording import open_log
 from robot_node.participant import RobotParticipant
 from schemas.messages import Announce, Bye, Init, Ready, Stats, Stop
 from workpiece_node.participant import WorkpieceParticipant

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim import algorithms, monolithic, scenario, timeseries
+from cosim import algorithms, scenario, timeseries
 from cosim.cli import main
+from cosim.tools import monolithic
 from master_node import harness
 
 ROOT = Path(__file__).resolve().parents[1]

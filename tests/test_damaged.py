@@ -268,8 +268,8 @@ def test_no_damage_lets_a_changed_message_through(original: Original, tmp_path: 
     bit for bit, and nothing raises but the one-line errors."""
     import warnings
 
-    from cosim import recording
-    from cosim.mcapscan import McapScan
+    from cosim.tools import recording
+    from cosim.tools.mcapscan import McapScan
 
     messages = {(topic, seq): data for c in original.chunks for topic, seq, data in c.messages}
     path = tmp_path / "fuzzed.mcap"

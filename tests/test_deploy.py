@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from cosim import codec, recording, records
+from cosim import codec, records
+from cosim.tools import recording
 from cosim.transport import free_port
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from cosim import cli, extras, recording
+from cosim import extras
+from cosim.tools import cli, recording
 
 ROOT = Path(__file__).resolve().parents[1]
 OPTIONAL = (*extras.EXTRAS, "scipy")

@@ -106,7 +106,7 @@ def test_closed_form_forces_are_bit_identical() -> None:
 
 
 def test_time_scales_are_bit_identical() -> None:
-    from cosim import report
+    from cosim.tools import report
 
     for path, expected in ((SHORT, TIME_SCALES), (PAPER, PAPER_TIME_SCALES)):
         assert {k: float(v).hex() for k, v in report.time_scales(load(path)).items()} == expected

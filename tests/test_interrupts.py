@@ -194,7 +194,7 @@ def test_in_process_runs_stopped_by_a_signal_keep_their_rows(command: str, targe
     assert summary["rows"] < (800_001 if command == "mono" else 45_001)
     assert "Traceback" not in c.stderr and len(c.stderr.strip().splitlines()) == 1, c.stderr
     if command == "mono":  # the recording is closed with the same summary
-        from cosim.runlog import read_series
+        from cosim.tools.runlog import read_series
 
         series, meta, _ = read_series(out / "run.mcap")
         assert meta["status"] == "interrupted" and len(series) == summary["rows"]
@@ -220,8 +220,8 @@ def test_mono_kill_9_then_recover(commands: list[Command], tmp_path: Path) -> No
 def test_recover_fits_a_header_that_promises_more_rows(tmp_path: Path) -> None:
     """A file written before the header was kept current (or cut mid-write): the header says the
     whole run, fewer rows and a torn one follow. Recover keeps the whole rows and says so."""
-    from cosim import salvage
     from cosim.scenario import load
+    from cosim.tools import salvage
 
     sc = load(SHORT)
     (tmp_path / "scenario.json").write_text(json.dumps(sc.data))

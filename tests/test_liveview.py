@@ -23,7 +23,7 @@ from driven_run import drive
 from mcap.reader import make_reader
 
 from cosim import codec, records
-from cosim.runlog import read_series
+from cosim.tools.runlog import read_series
 from cosim.transport import free_port
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import monolithic, scenario, timeseries
+from cosim import scenario, timeseries
+from cosim.tools import monolithic
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ROOT / "scenarios" / "short.toml"

@@ -116,7 +116,7 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
     # and the values in it are the recording's, read back with Rerun's own reader
     from test_liveview import rrd_scalars
 
-    from cosim.runlog import read_series
+    from cosim.tools.runlog import read_series
 
     series, _, _ = read_series(out / "run.mcap")
     plots = rrd_scalars(rrd)

@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim import metrics, monolithic, reference, scenario, timeseries
+from cosim import scenario, timeseries
 from cosim.rundir import write_json, write_run_dir
+from cosim.tools import metrics, monolithic, reference
 from master_node import harness
 
 ROOT = Path(__file__).resolve().parents[1]

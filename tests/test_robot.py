@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from cosim import monolithic, scenario, timeseries
+from cosim import scenario, timeseries
+from cosim.tools import monolithic
 from robot_node.model import RobotParams, base_motion, commanded, trajectory_end
 
 ROOT = Path(__file__).resolve().parents[1]

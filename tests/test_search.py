@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from cosim import monolithic, scenario
+from cosim import scenario
+from cosim.tools import monolithic
 from master_node import harness
 from workpiece_node.cutting import P_SEARCH
 

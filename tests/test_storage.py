@@ -100,7 +100,7 @@ def test_full_disk_launch(tmp_path: Path) -> None:
 
 
 def _complete_mcap(path: Path) -> bool:
-    from cosim.mcapscan import MAGIC
+    from cosim.tools.mcapscan import MAGIC
 
     return path.exists() and path.read_bytes().endswith(MAGIC)
 

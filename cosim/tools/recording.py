@@ -12,7 +12,7 @@ in batches. Chunks are small (256 KiB) and flushed as they close, so a kill -9 a
 leaves every complete chunk readable; ``cosim recover`` rewrites such a file as a valid, indexed
 one.
 
-Every reader here reads through :mod:`cosim.mcapscan`: a damaged record (flipped bytes, a zeroed
+Every reader here reads through :mod:`cosim.tools.mcapscan`: a damaged record (flipped bytes, a zeroed
 block, a cut end) is skipped whole, CRCs checked, and reading carries on with the intact records
 after it. What each reader then does with a gap: ``recover`` keeps every intact message, the
 metadata, schemas and attachments, and says what it saved and dropped per channel; ``export``,
@@ -42,7 +42,7 @@ from mcap.writer import CompressionType, Writer
 
 import schemas
 from cosim import __version__
-from cosim.mcapscan import McapScan, NotMcapError
+from cosim.tools.mcapscan import McapScan, NotMcapError
 
 CHUNK_BYTES = 256 * 1024
 COMPRESSION = CompressionType.LZ4

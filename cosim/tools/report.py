@@ -233,7 +233,7 @@ def load(sweep_dir: str | Path, timing_run: str | Path | None = None,
 
 
 def _load_converged(data: ReportData, path: Path) -> None:
-    from cosim import metrics
+    from cosim.tools import metrics
 
     try:
         summ = _read_json(path / "summary.json", "the summary of a cosim reference")
@@ -772,8 +772,8 @@ SAMPLING_NEAR = 0.1  # a harmonic of the sampling pattern within 10 % of a mode 
 def sampling_note(sc: dict[str, Any], ts: dict[str, float]) -> str:
     """Samples per revolution at the micro step, the repeat frequency of where the samples fall on
     the tooth path, and a warning when one of its first four harmonics lies near a structural mode."""
-    from cosim.reference import sampling
     from cosim.scenario import Scenario
+    from cosim.tools.reference import sampling
 
     info = sampling(Scenario(sc), float(sc["scenario"]["micro_step_s"]))
     text = (f"Sampling: the micro step {info['micro_step_s']:g} s gives {info['samples_per_revolution']:.6g} samples "

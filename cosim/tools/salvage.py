@@ -65,7 +65,7 @@ def _alive(pid: int) -> bool:
 
 
 def _recording_complete(path: Path) -> bool:
-    from cosim.mcapscan import MAGIC
+    from cosim.tools.mcapscan import MAGIC
 
     with open(path, "rb") as fh:
         fh.seek(0, os.SEEK_END)
@@ -142,7 +142,7 @@ def salvage(run_dir: str | Path) -> list[str]:
     incomplete = list(old.get("incomplete", []))
     mcap = d / RECORDING
     if mcap.exists() and not _recording_complete(mcap):
-        from cosim import recording
+        from cosim.tools import recording
 
         dst = d / "run.recovered.mcap"
         try:

@@ -48,8 +48,8 @@ class Run:
     def open(path: str | Path) -> Run:
         p = Path(path)
         if p.is_file():
-            from cosim.recording import RecordingError
-            from cosim.runlog import read_series
+            from cosim.tools.recording import RecordingError
+            from cosim.tools.runlog import read_series
 
             try:
                 series, summary, scenario = read_series(p)

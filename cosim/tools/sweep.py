@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from cosim import metrics
+from cosim.tools import metrics
 
 # the paper's Fig. 12 range, up to where it calls the error erratic (above 1e-3 s)
 DEFAULT_HS = (1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)

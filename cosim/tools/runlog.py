@@ -27,10 +27,10 @@ from mcap.records import Metadata
 
 import schemas
 from cosim import __version__, codec, records
-from cosim.mcapscan import McapScan
 from cosim.participant import Participant, port_size
-from cosim.recording import McapLog, RecordingError, check_recording, open_scan, warn_damage
 from cosim.timeseries import DTYPE, INDEX, NAMES
+from cosim.tools.mcapscan import McapScan
+from cosim.tools.recording import McapLog, RecordingError, check_recording, open_scan, warn_damage
 from schemas.messages import Announce, Message, Ready, Stop
 
 FILENAME = "run.mcap"

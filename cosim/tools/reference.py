@@ -37,9 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from cosim import metrics, monolithic, timeseries
+from cosim import timeseries
 from cosim.rundir import write_json, write_run_dir
 from cosim.scenario import Scenario
+from cosim.tools import metrics, monolithic
 
 RATIO = 2
 LEVELS = 4  # dt .. dt/8: the extrapolation from dt/2, dt/4, dt/8; dt is the scenario's own mono

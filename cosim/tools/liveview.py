@@ -22,10 +22,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from cosim import codec, records, timeseries
+from cosim.observer import RERUN_SINKS as SINKS
 
 BATCH = 4096
 HOLD = 65536  # accepted steps kept waiting for a participant that sends none, before dropping them
-SINKS = ("spawn", "connect", "save", "serve")
 
 
 # entity path -> time-series column, in the paper's numbering and naming
