@@ -10,7 +10,7 @@ from typing import Any, TypeVar
 
 import msgspec
 
-from schemas.messages import SCHEMA_VERSION, TYPES, Message, Port
+from schemas.messages import TYPES, Message, Port
 
 M = TypeVar("M", bound=Message)
 
@@ -45,4 +45,4 @@ def decode(kind: str, payload: bytes, run: str | None = None) -> Any:
     return msg
 
 
-__all__ = ["encode", "decode", "DecodeError", "SCHEMA_VERSION", "TYPES"]
+__all__ = ["encode", "decode", "DecodeError"]

@@ -16,6 +16,7 @@ import numpy as np
 
 from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
+from cosim.poly import eval_poly
 
 # Layout of the trajectory vector.
 T_X0, T_T0, T_RAMP, T_CRUISE, T_V = 0, 1, 2, 3, 4
@@ -85,17 +86,6 @@ def robot_accel(x, v, p, pd, force, m, k, d):
     return (k * (p - x) + d * (pd - v) + force) / m
 
 
-@njit(cache=True, inline="always")
-def eval_poly(coef, s, col):
-    """Value at s in [0, 1] of the input polynomial ``sum_i coef[i, col] s**i`` over a step."""
-    val = 0.0
-    sp = 1.0
-    for i in range(coef.shape[0]):
-        val += coef[i, col] * sp
-        sp *= s
-    return val
-
-
 @njit(cache=True)
 def robot_advance(state, step, n, dt, m, k, d, traj, force_poly, work):
     """Advance ``state`` = [[x], [v]] (2x3) by n micro steps from sample ``step``; the coupling
@@ -138,4 +128,4 @@ def commanded(t: np.ndarray, traj: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["RobotParams", "base_motion", "robot_advance", "robot_accel", "initial_state", "commanded",
-           "trajectory_end", "eval_poly"]
+           "trajectory_end"]

@@ -24,8 +24,8 @@ import numpy as np
 
 from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
-from robot_node.model import eval_poly
-from workpiece_node.cutting import Cutter, commit_tips, cutting_force
+from cosim.poly import eval_poly
+from workpiece_node.cutting import commit_tips, cutting_force
 
 # Rows of the workpiece state (5 x 3).
 S_XT, S_VT, S_XW, S_VW, S_FC = 0, 1, 2, 3, 4
@@ -137,5 +137,5 @@ def initial_state(robot_position: np.ndarray) -> np.ndarray:
     return s
 
 
-__all__ = ["Cutter", "WorkpieceParams", "workpiece_advance", "initial_state", "tool_accel", "workpiece_accel",
+__all__ = ["WorkpieceParams", "workpiece_advance", "initial_state", "tool_accel", "workpiece_accel",
            "coupling_force", "taylor"]

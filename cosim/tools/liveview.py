@@ -340,46 +340,4 @@ class RerunView:
         self.rec.disconnect()
 
 
-__all__ = ["RerunView", "open_stream", "blueprint", "SINKS"]
-
-
-class ViewProcess:
-    """The live view of a run as its own, lower-priority process (``cosim view``), started by the
-    master: the view's decoding and the Rerun SDK's threads never hold the master's GIL, and the
-    run's processes get the cores first. Started and subscribed before the run begins."""
-
-    def __init__(self, bus: Any, sink: list[str], connect: list[str], reference: Path | None = None,
-                 timeout_s: float = 60.0) -> None:
-        import subprocess
-        import sys
-        import time
-
-        cmd = [sys.executable, "-m", "cosim.cli", "view", "--run", bus.run, "--rerun", *sink]
-        for endpoint in connect:
-            cmd += ["--connect", endpoint]
-        if reference is not None:
-            cmd += ["--reference", str(reference)]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        deadline = time.monotonic() + timeout_s
-        while not bus.alive(bus.key("viewer", "alive/*"), timeout_s=0.2):
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"the view process exited with code {self.proc.returncode}")
-            if time.monotonic() > deadline:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-                raise RuntimeError(f"the view process did not join run {bus.run!r} within {timeout_s:g} s")
-            time.sleep(0.1)
-
-    def close(self, timeout_s: float = 120.0) -> None:
-        """Wait for the view to write out what it has (it ends at the run's stop message)."""
-        import subprocess
-
-        try:
-            self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+__all__ = ["RerunView", "open_stream", "blueprint"]

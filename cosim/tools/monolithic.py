@@ -22,9 +22,9 @@ import numpy as np
 
 from cosim import interrupts
 from cosim.jit import njit
-from cosim.newmark import BETA, GAMMA, correct, effective_mass, predict
+from cosim.newmark import correct, effective_mass, predict
 from cosim.scenario import Scenario
-from cosim.timeseries import DTYPE, NAMES, TimeSeriesWriter
+from cosim.timeseries import NAMES, TimeSeriesWriter
 from robot_node.model import RobotParams, base_motion, robot_accel
 from robot_node.model import initial_state as robot_initial
 from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, P_SEARCH, Cutter, commit_tips, cutting_force
@@ -235,4 +235,4 @@ def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
     return tally.result()
 
 
-__all__ = ["Monolithic", "run", "MonoResult", "record_row", "DTYPE", "BETA", "GAMMA"]
+__all__ = ["Monolithic", "run", "MonoResult", "record_row"]
