@@ -16,7 +16,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 _REQUIRED = object()
 
@@ -157,6 +157,13 @@ SPEC: dict[str, dict[str, Field]] = {
 }
 
 
+class Sections(Protocol):
+    """What a model's parameters are read from: the validated sections in the file's units (a
+    :class:`Scenario`, or its ``data`` as an ``init`` message carries it)."""
+
+    def __getitem__(self, section: str) -> dict[str, Any]: ...
+
+
 @dataclass
 class Scenario:
     """A validated scenario: ``data[section][key]`` in the file's units, plus where it came from."""
@@ -204,6 +211,13 @@ class Scenario:
         """Nominal feed speed in m/s: f_z * N * rpm / 60."""
         c = self.data["cutting"]
         return c["feed_per_tooth_mm"] * 1e-3 * self.data["tool"]["flutes"] * c["spindle_speed_rpm"] / 60.0
+
+    @property
+    def tool_tip_mass(self) -> float:
+        """[kg] The tool's mass splits in two halves: the tip (the workpiece subsystem's tool tip)
+        and the rest, which moves with the spindle (added to the robot's mass). Both models read
+        their half from here."""
+        return 0.5 * self.data["tool"]["mass_kg"]
 
     def with_overrides(self, assignments: list[str]) -> Scenario:
         data = copy.deepcopy(self.data)

@@ -11,12 +11,16 @@ ramps back to rest; y and z stay at 0. Pure numerics: no I/O.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
 from cosim.poly import eval_poly
+
+if TYPE_CHECKING:
+    from cosim.scenario import Scenario
 
 # Layout of the trajectory vector.
 T_X0, T_T0, T_RAMP, T_CRUISE, T_V = 0, 1, 2, 3, 4
@@ -30,9 +34,9 @@ class RobotParams:
     trajectory: np.ndarray  # float64[5], see T_*
 
     @staticmethod
-    def from_scenario(sc) -> RobotParams:
-        r, tool, tr = sc["robot"], sc["tool"], sc["trajectory"]
-        m = np.full(3, r["mass_kg"] + 0.5 * tool["mass_kg"])
+    def from_scenario(sc: Scenario) -> RobotParams:
+        r, tr = sc["robot"], sc["trajectory"]
+        m = np.full(3, r["mass_kg"] + sc.tool_tip_mass)  # the spindle's half of the tool: as much as the tip's
         k = np.asarray(r["stiffness_N_mm"], dtype=float) * 1e3
         d = 2.0 * np.asarray(r["damping_ratio"], dtype=float) * np.sqrt(k * m)
         traj = np.array([tr["start_x_mm"] * 1e-3, tr["start_time_s"], tr["ramp_time_s"], tr["cruise_time_s"],

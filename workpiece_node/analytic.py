@@ -8,12 +8,12 @@ those on the tool. Used to print a comparison beside simulated forces and as a t
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
+from workpiece_node.cutting import CutParams
 
-def immersion(mode: str, radial_depth: float, diameter: float) -> tuple[float, float]:
-    """Entry and exit angles [rad] of side milling with radial depth ae on tool diameter D."""
-    swept = math.acos(1.0 - 2.0 * radial_depth / diameter)
-    return (0.0, swept) if mode == "up" else (math.pi - swept, math.pi)
+if TYPE_CHECKING:
+    from cosim.scenario import Sections
 
 
 def average_forces(flutes: int, ap: float, c: float, ktc: float, krc: float, kac: float, kte: float, kre: float,
@@ -33,9 +33,6 @@ def average_forces(flutes: int, ap: float, c: float, ktc: float, krc: float, kac
     return (k * (fx(phi_ex) - fx(phi_st)), k * (fy(phi_ex) - fy(phi_st)), k * (fz(phi_ex) - fz(phi_st)))
 
 
-def scenario_average_forces(sc) -> tuple[float, float, float]:
-    tool, cut = sc["tool"], sc["cutting"]
-    st, ex = immersion(cut["mode"], cut["radial_depth_mm"], tool["diameter_mm"])
-    return average_forces(tool["flutes"], cut["axial_depth_mm"] * 1e-3, cut["feed_per_tooth_mm"] * 1e-3,
-                          cut["Ktc_MPa"] * 1e6, cut["Krc_MPa"] * 1e6, cut["Kac_MPa"] * 1e6, cut["Kte_N_mm"] * 1e3,
-                          cut["Kre_N_mm"] * 1e3, cut["Kae_N_mm"] * 1e3, st, ex)
+def scenario_average_forces(sc: Sections) -> tuple[float, float, float]:
+    c = CutParams.from_scenario(sc)
+    return average_forces(c.flutes, c.axial_depth, c.feed_per_tooth, *c.coefficients, *c.immersion)

@@ -24,10 +24,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cosim.jit import njit
+
+if TYPE_CHECKING:
+    from cosim.scenario import Sections
 
 # Layout of the float parameter vector handed to the kernels.
 P_R, P_RHO, P_LAM, P_HELIX, P_DZ, P_OMEGA = 0, 1, 2, 3, 4, 5
@@ -58,6 +62,55 @@ def search_window(radius: float, omega: float, dt: float, back_s: float, feed_sp
     return int(math.ceil(angle / (omega * dt))) + 2
 
 
+@dataclass(frozen=True)
+class CutParams:
+    """Tool, cut and workpiece block of a scenario in SI: the one place their unit factors are
+    applied. The cutter, the rigid-tool prediction, the closed-form averages, the report's time
+    scales and the live view's block all read them from here."""
+
+    radius: float  # tool [m]
+    flutes: int
+    slices: int  # axial layers
+    pitch: np.ndarray  # angle from each flute to the next [rad]
+    helix: float  # [rad]
+    runout_offset: float  # [m]
+    runout_angle: float  # [rad]
+    axial_depth: float  # ap [m]
+    radial_depth: float  # ae [m]
+    feed_per_tooth: float  # [m]
+    omega: float  # spindle [rad/s]
+    tooth_period: float  # [s]
+    coefficients: tuple[float, float, float, float, float, float]  # Ktc, Krc, Kac [Pa]; Kte, Kre, Kae [N/m]
+    mode: str  # "up" or "down"
+    immersion: tuple[float, float]  # entry and exit angle [rad], clockwise from +y (analytic.immersion)
+    block_length: float  # [m] along x, from x = 0
+    block_width: float  # [m] along y
+
+    @staticmethod
+    def from_scenario(sc: Sections) -> CutParams:
+        tool, cut, wp = sc["tool"], sc["cutting"], sc["workpiece"]
+        swept = math.acos(1.0 - 2.0 * cut["radial_depth_mm"] / tool["diameter_mm"])
+        return CutParams(
+            radius=tool["diameter_mm"] * 0.5e-3, flutes=int(tool["flutes"]), slices=int(tool["slices"]),
+            pitch=np.radians(np.asarray(tool["pitch_deg"], dtype=float)), helix=math.radians(tool["helix_deg"]),
+            runout_offset=tool["runout_offset_um"] * 1e-6, runout_angle=math.radians(tool["runout_angle_deg"]),
+            axial_depth=cut["axial_depth_mm"] * 1e-3, radial_depth=cut["radial_depth_mm"] * 1e-3,
+            feed_per_tooth=cut["feed_per_tooth_mm"] * 1e-3, omega=cut["spindle_speed_rpm"] * 2 * math.pi / 60.0,
+            tooth_period=60.0 / (cut["spindle_speed_rpm"] * tool["flutes"]),
+            coefficients=(cut["Ktc_MPa"] * 1e6, cut["Krc_MPa"] * 1e6, cut["Kac_MPa"] * 1e6,
+                          cut["Kte_N_mm"] * 1e3, cut["Kre_N_mm"] * 1e3, cut["Kae_N_mm"] * 1e3),
+            mode=str(cut["mode"]), immersion=(0.0, swept) if cut["mode"] == "up" else (math.pi - swept, math.pi),
+            block_length=wp["length_mm"] * 1e-3, block_width=wp["width_mm"] * 1e-3)
+
+    @property
+    def block_y(self) -> tuple[float, float]:
+        """The block's y extent. The tool path runs along y = 0; the block face sits at radius - ae
+        on the side that gives the requested mode for a clockwise tool: material at +y is up
+        milling, at -y down milling."""
+        face = self.radius - self.radial_depth
+        return (face, face + self.block_width) if self.mode == "up" else (-face - self.block_width, -face)
+
+
 @dataclass
 class Cutter:
     """Tool, coefficients and workpiece block of one scenario, in SI, plus the layered geometry."""
@@ -83,35 +136,21 @@ class Cutter:
         return int(self.lags[:, :, 1].max()) + self.search + 2
 
     @staticmethod
-    def from_scenario(sc, dt: float, max_block: int = 1) -> Cutter:
+    def from_scenario(sc: Sections, dt: float, max_block: int = 1) -> Cutter:
         """``max_block``: most micro steps one call may advance before a restore (the macro step)."""
-        tool, cut, wp = sc["tool"], sc["cutting"], sc["workpiece"]
-        radius = tool["diameter_mm"] * 0.5e-3
-        n = int(tool["flutes"])
-        layers = int(tool["slices"])
-        ap = cut["axial_depth_mm"] * 1e-3
-        ae = cut["radial_depth_mm"] * 1e-3
-        omega = cut["spindle_speed_rpm"] * 2 * math.pi / 60.0
+        c = CutParams.from_scenario(sc)
+        radius, n, layers, ap, omega = c.radius, c.flutes, c.slices, c.axial_depth, c.omega
         p = np.zeros(N_PARAMS)
         p[P_R] = radius
-        p[P_RHO] = tool["runout_offset_um"] * 1e-6
-        p[P_LAM] = math.radians(tool["runout_angle_deg"])
-        p[P_HELIX] = math.tan(math.radians(tool["helix_deg"])) / radius
+        p[P_RHO] = c.runout_offset
+        p[P_LAM] = c.runout_angle
+        p[P_HELIX] = math.tan(c.helix) / radius
         p[P_DZ] = ap / layers
         p[P_OMEGA] = omega
-        p[P_KTC], p[P_KRC], p[P_KAC] = (cut[k] * 1e6 for k in ("Ktc_MPa", "Krc_MPa", "Kac_MPa"))
-        p[P_KTE], p[P_KRE], p[P_KAE] = (cut[k] * 1e3 for k in ("Kte_N_mm", "Kre_N_mm", "Kae_N_mm"))
-        # The tool path runs along y = 0; the block face sits at radius - ae on the side that gives
-        # the requested mode for a clockwise tool: material at +y is up milling, at -y down milling.
-        face = radius - ae
-        width = wp["width_mm"] * 1e-3
-        p[P_BX0], p[P_BX1] = 0.0, wp["length_mm"] * 1e-3
-        if cut["mode"] == "up":
-            p[P_BY0], p[P_BY1] = face, face + width
-        else:
-            p[P_BY0], p[P_BY1] = -face - width, -face
-        pitch = np.radians(np.asarray(tool["pitch_deg"], dtype=float))
-        psi = np.concatenate([[0.0], np.cumsum(pitch)[:-1]])
+        p[P_KTC], p[P_KRC], p[P_KAC], p[P_KTE], p[P_KRE], p[P_KAE] = c.coefficients
+        p[P_BX0], p[P_BX1] = 0.0, c.block_length
+        p[P_BY0], p[P_BY1] = c.block_y
+        psi = np.concatenate([[0.0], np.cumsum(c.pitch)[:-1]])
         z = (np.arange(layers) + 0.5) * ap / layers
         rev = 2 * math.pi / (omega * dt)  # samples per revolution
         lags = np.zeros((n, 2 * n, 2), dtype=np.int64)
@@ -125,7 +164,7 @@ class Cutter:
             # most recent pass first: it usually bounds the material, so the search stops early
             for col, (back, k) in enumerate(sorted(passes)):
                 lags[j, col] = (k, back)
-        feed = cut["feed_per_tooth_mm"] * 1e-3 * n * omega / (2 * math.pi)
+        feed = c.feed_per_tooth * n * omega / (2 * math.pi)
         back = int(lags[:, :, 1].max())
         p[P_SEARCH] = search_window(radius, omega, dt, back * dt, feed, p[P_RHO])
         hist = back + int(p[P_SEARCH]) + 2

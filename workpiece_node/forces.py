@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cosim.jit import njit
-from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, Cutter, commit_tips, cutting_force
+from workpiece_node.cutting import FORCE_SIZE, P_BX1, P_OMEGA, Cutter, commit_tips, cutting_force
+
+if TYPE_CHECKING:
+    from cosim.scenario import Scenario
 
 COLUMNS = ("t_s", "Fx_N", "Fy_N", "Fz_N", "spindle_angle_rad", "torque_N_m")
 
@@ -43,11 +47,11 @@ class RigidCut:
     misses: np.ndarray = field(default_factory=lambda: np.zeros(1))
 
     @staticmethod
-    def from_scenario(sc, start_x: float | None = None) -> RigidCut:
+    def from_scenario(sc: Scenario, start_x: float | None = None) -> RigidCut:
         """``start_x`` [m]: tool centre at t = 0; default mid-block (a steady cut)."""
         dt = sc.micro_step
         cutter = Cutter.from_scenario(sc, dt)
-        x0 = 0.5 * sc["workpiece"]["length_mm"] * 1e-3 if start_x is None else start_x
+        x0 = 0.5 * float(cutter.params[P_BX1]) if start_x is None else start_x
         cutter.prefill(0, x0, 0.0, sc.feed_speed)
         return RigidCut(cutter, x0, sc.feed_speed)
 

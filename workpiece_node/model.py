@@ -19,6 +19,7 @@ discrete equations. Pure numerics: no I/O.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
 from cosim.poly import eval_poly
 from workpiece_node.cutting import commit_tips, cutting_force
+
+if TYPE_CHECKING:
+    from cosim.scenario import Scenario
 
 # Rows of the workpiece state (5 x 3).
 S_XT, S_VT, S_XW, S_VW, S_FC = 0, 1, 2, 3, 4
@@ -41,9 +45,9 @@ class WorkpieceParams:
     damping: np.ndarray
 
     @staticmethod
-    def from_scenario(sc) -> WorkpieceParams:
+    def from_scenario(sc: Scenario) -> WorkpieceParams:
         tool, wp = sc["tool"], sc["workpiece"]
-        mt = np.full(3, 0.5 * tool["mass_kg"])
+        mt = np.full(3, sc.tool_tip_mass)
         kc = np.asarray(tool["stiffness_N_mm"], dtype=float) * 1e3
         dc = 2.0 * np.asarray(tool["damping_ratio"], dtype=float) * np.sqrt(kc * mt)
         mw = np.full(3, float(wp["mass_kg"]))

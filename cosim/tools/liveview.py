@@ -23,6 +23,7 @@ import rerun.blueprint as rrb
 
 from cosim import codec, records, timeseries
 from cosim.observer import RERUN_SINKS as SINKS
+from workpiece_node.cutting import CutParams
 
 BATCH = 4096
 HOLD = 65536  # accepted steps kept waiting for a participant that sends none, before dropping them
@@ -274,13 +275,8 @@ class RerunView:
             self.flush()
 
     def _log_block(self, sc: dict[str, Any]) -> None:
-        wp, cut, tool = sc["workpiece"], sc["cutting"], sc["tool"]
-        radius = tool["diameter_mm"] * 0.5e-3
-        face = radius - cut["radial_depth_mm"] * 1e-3
-        width = wp["width_mm"] * 1e-3
-        length = wp["length_mm"] * 1e-3
-        y0 = face if cut["mode"] == "up" else -face - width
-        ap = cut["axial_depth_mm"] * 1e-3
+        c = CutParams.from_scenario(sc)
+        radius, length, width, ap, y0 = c.radius, c.block_length, c.block_width, c.axial_depth, c.block_y[0]
         self.rec.log("world/workpiece_block", rr.Boxes3D(mins=[[0.0, y0, 0.0]], sizes=[[length, width, ap]],
                                                          colors=[[150, 150, 160, 120]]), static=True)
         self.rec.log("world/tool", rr.Cylinders3D(lengths=[ap * 2], radii=[radius], centers=[[0.0, 0.0, ap]],

@@ -25,6 +25,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from cosim import timeseries
+from cosim.scenario import Scenario
+from robot_node.model import T_RAMP, T_V, RobotParams
+from workpiece_node.cutting import CutParams
+from workpiece_node.model import WorkpieceParams
 
 # The paper's numbers (Dantinne et al., "Performance and efficiency of co-simulation for milling
 # operations in robotic machining"): sec. 4, Table 2 (h = 1e-5 s against the monolithic model at
@@ -336,21 +340,22 @@ def engagement(mono: np.ndarray) -> tuple[float, float] | None:
 
 
 def time_scales(sc: dict[str, Any]) -> dict[str, float]:
-    """Periods of the model that set how coarse h may be (from the validated scenario, file units)."""
-    tool, rob, wp, cut, tr = sc["tool"], sc["robot"], sc["workpiece"], sc["cutting"], sc["trajectory"]
-    m_tip = 0.5 * tool["mass_kg"]
-    m_rob = rob["mass_kg"] + 0.5 * tool["mass_kg"]
-    f_tool = math.sqrt(tool["stiffness_N_mm"][0] * 1e3 / m_tip) / (2 * math.pi)
-    f_rob = math.sqrt(rob["stiffness_N_mm"][0] * 1e3 / m_rob) / (2 * math.pi)
-    f_wp = math.sqrt(wp["stiffness_N_mm"][0] * 1e3 / wp["mass_kg"]) / (2 * math.pi)
-    v = cut["feed_per_tooth_mm"] * 1e-3 * tool["flutes"] * cut["spindle_speed_rpm"] / 60.0
+    """Periods of the model that set how coarse h may be (from the validated scenario, file units;
+    the SI parameters as the models derive them)."""
+    scenario = Scenario(sc)
+    rob, wp = RobotParams.from_scenario(scenario), WorkpieceParams.from_scenario(scenario)
+    v, ramp = float(rob.trajectory[T_V]), float(rob.trajectory[T_RAMP])
+
+    def mode(k: np.ndarray, m: np.ndarray) -> float:  # x axis [Hz]
+        return math.sqrt(float(k[0]) / float(m[0])) / (2 * math.pi)
+
     return {
-        "tooth_period_s": 60.0 / (cut["spindle_speed_rpm"] * tool["flutes"]),
-        "tool_mode_Hz": f_tool, "robot_mode_Hz": f_rob, "workpiece_mode_Hz": f_wp,
-        "tool_mass_kg": tool["mass_kg"], "ramp_time_s": tr["ramp_time_s"],
-        "peak_accel_m_s2": 2.0 * v / tr["ramp_time_s"], "feed_m_s": v,
-        "robot_zeta": rob["damping_ratio"][0], "tool_zeta": tool["damping_ratio"][0],
-        "workpiece_zeta": wp["damping_ratio"][0],
+        "tooth_period_s": CutParams.from_scenario(sc).tooth_period,
+        "tool_mode_Hz": mode(wp.tool_stiffness, wp.tool_mass), "robot_mode_Hz": mode(rob.stiffness, rob.mass),
+        "workpiece_mode_Hz": mode(wp.stiffness, wp.mass),
+        "tool_mass_kg": sc["tool"]["mass_kg"], "ramp_time_s": ramp, "peak_accel_m_s2": 2.0 * v / ramp, "feed_m_s": v,
+        "robot_zeta": sc["robot"]["damping_ratio"][0], "tool_zeta": sc["tool"]["damping_ratio"][0],
+        "workpiece_zeta": sc["workpiece"]["damping_ratio"][0],
     }
 
 
@@ -772,7 +777,6 @@ SAMPLING_NEAR = 0.1  # a harmonic of the sampling pattern within 10 % of a mode 
 def sampling_note(sc: dict[str, Any], ts: dict[str, float]) -> str:
     """Samples per revolution at the micro step, the repeat frequency of where the samples fall on
     the tooth path, and a warning when one of its first four harmonics lies near a structural mode."""
-    from cosim.scenario import Scenario
     from cosim.tools.reference import sampling
 
     info = sampling(Scenario(sc), float(sc["scenario"]["micro_step_s"]))
