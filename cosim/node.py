@@ -40,7 +40,7 @@ from cosim.participant import Participant
 from cosim.progress import Reminder
 from cosim.scenario import Scenario, ScenarioError, validate
 from cosim.transport import Bus
-from cosim.usage import INIT_TIMEOUT_RANGE, OneLineParser, UserError, check_environment, seconds
+from cosim.usage import INIT_TIMEOUT_RANGE, OneLineParser, UserError, add_bus_flags, check_environment, seconds
 from schemas.messages import Announce, Bye, Error, Ready, Start, Stats
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED = 0, 1, 2, 3
@@ -276,12 +276,8 @@ def _arguments(argv: list[str] | None, role: str) -> Any:
     from cosim.transport import DEFAULT_ENDPOINT
 
     ap = OneLineParser(prog=f"python -m {role}_node", description=f"The {role} participant process.")
-    ap.add_argument("--run", default=os.environ.get("COSIM_RUN", "default"), help="run id (env COSIM_RUN)")
+    add_bus_flags(ap, mode=True, connect_default=DEFAULT_ENDPOINT)
     ap.add_argument("--name", default=role, help=f"participant name (default {role})")
-    ap.add_argument("--connect", action="append", help=f"Zenoh endpoint(s) to connect to (env COSIM_CONNECT; "
-                                                       f"default {DEFAULT_ENDPOINT})")
-    ap.add_argument("--listen", action="append", help="Zenoh endpoint(s) to listen on (env COSIM_LISTEN)")
-    ap.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"))
     ap.add_argument("--init-timeout", type=seconds("--init-timeout", *INIT_TIMEOUT_RANGE), default=120.0,
                     help="seconds to wait for the master's init")
     return ap.parse_args(argv)

@@ -30,8 +30,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Self
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from cosim.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -53,6 +57,14 @@ class Participant(ABC):
     outputs: tuple[Port, ...] = ()
     columns: tuple[str, ...] = ()  # time-series columns filled by ``observe``
     micro_step: float = 0.0
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario) -> Self:
+        """The participant at t = 0, from its sections of a validated scenario: how the harness,
+        a participant process and a redrive build every participant a scenario names. The
+        participants that stand for one in another process (the data plane's peers, the master's
+        checked records) are built from the run instead and keep this default."""
+        raise NotImplementedError(f"{cls.__name__} is not built from a scenario")
 
     @abstractmethod
     def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray: ...

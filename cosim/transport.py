@@ -39,9 +39,9 @@ from typing import Any
 import zenoh
 
 from cosim import auth, codec
+from cosim.usage import DEFAULT_ENDPOINT
 from schemas.messages import Message
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_LEASE_S = 3.0  # zenoh's own default is 10 s; a link silent this long is closed
 # Our largest message is a block of records (a mono recording's results: ~0.6 MB); Zenoh's own
 # limit is 1 GiB, which lets one stranger's message take a gigabyte of a process's memory.

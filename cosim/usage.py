@@ -18,6 +18,8 @@ from typing import NoReturn
 STEP_TIMEOUT_RANGE = (0.05, 3600.0)  # s: below, a loaded machine's scheduling alone would trip it
 INIT_TIMEOUT_RANGE = (0.5, 86400.0)  # s: the participants' start (imports, kernel compilation) takes seconds
 
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"  # where a process connects or listens when no flag or COSIM_* says
+
 
 class UserError(Exception):
     """A mistake in the command line or its inputs: printed as one line, exit code 2."""
@@ -46,6 +48,31 @@ def seconds(flag: str, lo: float, hi: float) -> Callable[[str], float]:
 
 
 _FLAGS = ("", "0", "1", "false", "true", "no", "yes")
+
+
+def add_bus_flags(p: argparse.ArgumentParser, *, run: str | None = "env", endpoints: bool = True, mode: bool = False,
+                  connect: str = "Zenoh endpoint(s) to connect to", listen: str = "Zenoh endpoint(s) to listen on",
+                  connect_default: str = "", listen_default: str = "", prefix: str = "") -> None:
+    """``--run``, ``--connect``, ``--listen`` and ``--mode``: which run and which Zenoh bus a
+    command joins, defined here once for every parser (the node, the master, the CLI's commands).
+
+    ``run``: ``"env"`` (default ``COSIM_RUN``, else ``default``: a process started by hand or in
+    a container), ``"required"`` (an observer of a given run), ``None`` (no ``--run``), or any
+    other text: its help, for a command that makes up a run id when none is given. The defaults
+    say what an endpoint flag means when it is left out; ``prefix`` the option it goes with."""
+    if run == "env":
+        p.add_argument("--run", default=os.environ.get("COSIM_RUN", "default"), help="run id (env COSIM_RUN)")
+    elif run == "required":
+        p.add_argument("--run", required=True, help="run id")
+    elif run is not None:
+        p.add_argument("--run", help=run)
+    if endpoints:
+        for flag, what, default in (("connect", connect, connect_default), ("listen", listen, listen_default)):
+            env = f"env COSIM_{flag.upper()}" + (f"; default {default}" if default else "")
+            p.add_argument(f"--{flag}", action="append", help=f"{prefix}{what} ({env})")
+    if mode:
+        p.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"),
+                       help="Zenoh session mode (env COSIM_MODE; default peer)")
 
 
 def check_environment(environ: dict[str, str] | None = None) -> None:

@@ -34,12 +34,15 @@ PARTICIPANTS = {
 
 
 def participant_class(role: str) -> type[Participant]:
-    module, _, cls = PARTICIPANTS[role].partition(":")
-    return getattr(importlib.import_module(module), cls)  # type: ignore[no-any-return]
+    module, _, name = PARTICIPANTS[role].partition(":")
+    cls = getattr(importlib.import_module(module), name)
+    if not (isinstance(cls, type) and issubclass(cls, Participant)):
+        raise TypeError(f"{PARTICIPANTS[role]} (role {role}): expected a cosim.participant.Participant subclass")
+    return cls
 
 
 def load_participant(role: str, sc: Scenario) -> Participant:
-    return participant_class(role).from_scenario(sc)  # type: ignore[attr-defined,no-any-return]
+    return participant_class(role).from_scenario(sc)
 
 
 @dataclass

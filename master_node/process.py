@@ -40,7 +40,15 @@ from cosim.progress import Progress, Reminder
 from cosim.rundir import OutputError, begin, check_writable, check_writable_file, finish, prepare_out, storage_reason
 from cosim.scenario import ScenarioError, load
 from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, endpoints, process_config
-from cosim.usage import INIT_TIMEOUT_RANGE, STEP_TIMEOUT_RANGE, OneLineParser, UserError, check_environment, seconds
+from cosim.usage import (
+    INIT_TIMEOUT_RANGE,
+    STEP_TIMEOUT_RANGE,
+    OneLineParser,
+    UserError,
+    add_bus_flags,
+    check_environment,
+    seconds,
+)
 from master_node import harness
 from master_node.remote import Checked, Inbox, ParticipantLostError
 from master_node.watchdog import Watchdog, local_pid, wall_deadline
@@ -170,12 +178,8 @@ def _main(argv: list[str] | None) -> int:
     ap.add_argument("--out", default=env.get("COSIM_OUT") or None, help="output directory (env COSIM_OUT)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="scenario override, repeatable (env COSIM_SET: space-separated KEY=VALUE, applied first)")
-    ap.add_argument("--run", default=os.environ.get("COSIM_RUN", "default"), help="run id (env COSIM_RUN)")
-    ap.add_argument("--listen", action="append", help=f"Zenoh endpoint(s) to listen on (env COSIM_LISTEN; default "
-                                                      f"{DEFAULT_ENDPOINT} unless --connect is given)")
-    ap.add_argument("--connect", action="append", help="Zenoh endpoint(s) to connect to, e.g. a router (env "
-                                                       "COSIM_CONNECT)")
-    ap.add_argument("--mode", default=os.environ.get("COSIM_MODE", "peer"), choices=("peer", "client"))
+    add_bus_flags(ap, mode=True, connect="Zenoh endpoint(s) to connect to, e.g. a router",
+                  listen_default=f"{DEFAULT_ENDPOINT} unless --connect is given")
     ap.add_argument("--step-timeout", type=seconds("--step-timeout", *STEP_TIMEOUT_RANGE), default=1.0,
                     help="seconds a participant has for one step")
     ap.add_argument("--init-timeout", type=seconds("--init-timeout", *INIT_TIMEOUT_RANGE), default=120.0,

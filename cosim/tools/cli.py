@@ -22,7 +22,7 @@ from cosim.extras import MissingExtraError, require
 from cosim.progress import Progress
 from cosim.rundir import SWEEP_FILES, prepare_out, write_json
 from cosim.scenario import Scenario, ScenarioError, load
-from cosim.usage import STEP_TIMEOUT_RANGE, UserError, check_environment, seconds
+from cosim.usage import DEFAULT_ENDPOINT, STEP_TIMEOUT_RANGE, UserError, add_bus_flags, check_environment, seconds
 from cosim.usage import OneLineParser as _Parser
 
 ZENOH_COMMANDS = ("launch", "router", "record", "view", "replay")  # the ones that read COSIM_* (cosim.usage)
@@ -42,13 +42,6 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario value, e.g. --set robot.mass_kg=500 (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-
-def _add_endpoints(p: argparse.ArgumentParser, prefix: str = "") -> None:
-    """--connect/--listen of an observer process (the bus it joins)."""
-    p.add_argument("--connect", action="append",
-                   help=f"{prefix}endpoint(s) (env COSIM_CONNECT; default tcp/127.0.0.1:7447)")
-    p.add_argument("--listen", action="append", help=f"{prefix}endpoint(s) to listen on (env COSIM_LISTEN)")
 
 
 def cmd_mono(args: argparse.Namespace) -> int:
@@ -330,7 +323,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     import zenoh
 
     from cosim import auth
-    from cosim.transport import DEFAULT_ENDPOINT, ConfigError, endpoints, open_session, process_config
+    from cosim.transport import ConfigError, endpoints, open_session, process_config
 
     listen = endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
     try:
@@ -802,7 +795,7 @@ def build_parser() -> argparse.ArgumentParser:
     m = sub.add_parser("mono", help="monolithic reference run")
     _add_scenario(m)
     m.add_argument("--out", required=True, help="output directory (timeseries.npy, summary.json)")
-    m.add_argument("--run", help="run id in the recording (default: mono-<random>)")
+    add_bus_flags(m, run="run id in the recording (default: mono-<random>)", endpoints=False)
     m.add_argument("--no-record", action="store_true", help="do not record the time series to OUT/run.mcap")
     m.add_argument("--force", action="store_true", help="replace OUT if it holds a run (removed first, whole)")
     m.set_defaults(func=cmd_mono)
@@ -847,7 +840,7 @@ def build_parser() -> argparse.ArgumentParser:
     la = sub.add_parser("launch", help="the three processes (master, robot, workpiece) on this machine, over Zenoh")
     _add_scenario(la)
     la.add_argument("--out", required=True, help="output directory (as cosim run, plus logs/)")
-    la.add_argument("--run", help="run id (default: a new one)")
+    add_bus_flags(la, run="run id (default: a new one)", endpoints=False)
     la.add_argument("--no-record", action="store_true", help="do not record the run to OUT/run.mcap")
     la.add_argument("--rerun", nargs="+", metavar="SINK", help="live Rerun view: spawn | connect [URL] | save FILE.rrd "
                                                               "| serve")
@@ -862,14 +855,12 @@ def build_parser() -> argparse.ArgumentParser:
     ky.set_defaults(func=cmd_key)
 
     ro = sub.add_parser("router", help="a Zenoh router, for nodes on several machines")
-    ro.add_argument("--listen", action="append", help="endpoint(s) (default tcp/127.0.0.1:7447; env COSIM_LISTEN)")
-    ro.add_argument("--connect", action="append", help="other routers to connect to (env COSIM_CONNECT)")
+    add_bus_flags(ro, run=None, connect="other routers to connect to", listen_default=DEFAULT_ENDPOINT)
     ro.set_defaults(func=cmd_router)
     rec = sub.add_parser("record", help="record every message of a run to MCAP (an observer on the bus)")
-    rec.add_argument("--run", required=True)
+    add_bus_flags(rec, run="required", connect_default=DEFAULT_ENDPOINT)
     rec.add_argument("--out", required=True, help="MCAP file")
     rec.add_argument("--scenario", help="scenario file to attach")
-    _add_endpoints(rec)
     rec.add_argument("--stdin", action="store_true", help="read the messages from a master's tap on stdin "
                                                           "(how cosim master --record runs it)")
     rec.add_argument("--scenario-json", help="with --stdin: the validated scenario, for the metadata")
@@ -916,7 +907,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--reference", help="a cosim mono run directory: adds the eq. 1 error plots")
     rp.add_argument("--bus", action="store_true", help="republish the recorded messages on Zenoh under a new run id")
     rp.add_argument("--new-run", help="run id for --bus (default: a new one)")
-    _add_endpoints(rp, "with --bus: ")
+    add_bus_flags(rp, run=None, connect_default=DEFAULT_ENDPOINT, prefix="with --bus: ")
     rp.add_argument("--redrive", choices=("robot", "workpiece"),
                     help="run this subsystem fresh against the other's recorded outputs and compare")
     rp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -925,11 +916,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=cmd_replay)
 
     vw = sub.add_parser("view", help="live Rerun view of a run (an observer on the bus)")
-    vw.add_argument("--run", required=True)
+    add_bus_flags(vw, run="required", connect_default=DEFAULT_ENDPOINT)
     vw.add_argument("--rerun", nargs="+", required=True, metavar="SINK",
                     help="spawn | connect [URL] | save FILE.rrd | serve")
     vw.add_argument("--reference", help="a cosim mono run directory: adds the eq. 1 error plots")
-    _add_endpoints(vw)
     vw.add_argument("--nice", type=int, default=10, help="niceness added to this process (default 10; 0: none)")
     vw.add_argument("--stdin", action="store_true", help="read the messages from a master's tap on stdin "
                                                          "(how cosim master --rerun runs it)")
