@@ -1,7 +1,8 @@
 """The ``cosim`` command line. User mistakes end with one line on stderr and exit code 2.
 
-This module is the application layer: like ``cosim.tools.monolithic`` it may import the node packages,
-lazily, inside the command that needs them.
+A tool (``cosim.tools``): it may import the framework and the node packages, lazily, inside the
+command that needs them, so a command pays only for its own imports. ``cosim.cli`` re-exports
+its ``main`` under the name scripts and the console script use.
 """
 
 from __future__ import annotations

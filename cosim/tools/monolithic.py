@@ -1,6 +1,6 @@
 """The monolithic reference: robot, tool tip and workpiece in one integrator, no exchange.
 
-This is the one module of ``cosim`` that composes both models (it imports ``robot_node`` and
+A tool, not framework: the one module that composes both models (it imports ``robot_node`` and
 ``workpiece_node``), because a reference must integrate both subsystems' equations together.
 
 Per micro step it uses the subsystems' own code (accelerations, coupling force, Newmark helpers,
