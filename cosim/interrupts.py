@@ -83,12 +83,6 @@ def done() -> None:
             signal.signal(sig, signal.SIG_IGN)
 
 
-def reset() -> None:
-    """Back to the first-signal-raises state (for a process that runs several runs, and tests)."""
-    _state.stopping = False
-    _state.pending = None
-
-
 @contextlib.contextmanager
 def deferred() -> Iterator[None]:
     """A signal arriving inside the block is raised at its end."""

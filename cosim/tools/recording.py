@@ -676,11 +676,6 @@ def export(path: str | Path, csv_dir: str | Path | None = None, parquet_dir: str
         return files
 
 
-def export_csv(path: str | Path, out_dir: str | Path, parquet: bool = False) -> list[Path]:
-    """One CSV (or Parquet) table per channel (:func:`export`)."""
-    return export(path, None if parquet else out_dir, out_dir if parquet else None)
-
-
 def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
             factories: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run one subsystem fresh against the other's recorded outputs: each of its recorded step
