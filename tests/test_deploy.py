@@ -112,7 +112,8 @@ def test_dockerfile_copies_the_installed_packages() -> None:
     lines = (ROOT / "Dockerfile").read_text().splitlines()
     copied = {c for line in lines if line.startswith("COPY ") and "--from" not in line for c in line.split()[1:-1]}
     packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-    assert set(packages) | {"pyproject.toml", "README.md", "scenarios"} <= copied
+    top = {p.split(".")[0] for p in packages}  # COPY cosim brings cosim.tools along
+    assert top | {"pyproject.toml", "README.md", "scenarios"} <= copied
     admitted = {line[1:].rstrip("/") for line in (ROOT / ".dockerignore").read_text().splitlines() if line.startswith("!")}
     assert copied <= admitted and all((ROOT / c).exists() for c in copied)
     stages = [line for line in lines if line.startswith("FROM ")]
