@@ -11,11 +11,16 @@ ramps back to rest; y and z stay at 0. Pure numerics: no I/O.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
+from cosim.poly import eval_poly
+
+if TYPE_CHECKING:
+    from cosim.scenario import Scenario
 
 # Layout of the trajectory vector.
 T_X0, T_T0, T_RAMP, T_CRUISE, T_V = 0, 1, 2, 3, 4
@@ -29,9 +34,9 @@ class RobotParams:
     trajectory: np.ndarray  # float64[5], see T_*
 
     @staticmethod
-    def from_scenario(sc) -> RobotParams:
-        r, tool, tr = sc["robot"], sc["tool"], sc["trajectory"]
-        m = np.full(3, r["mass_kg"] + 0.5 * tool["mass_kg"])
+    def from_scenario(sc: Scenario) -> RobotParams:
+        r, tr = sc["robot"], sc["trajectory"]
+        m = np.full(3, r["mass_kg"] + sc.tool_tip_mass)  # the spindle's half of the tool: as much as the tip's
         k = np.asarray(r["stiffness_N_mm"], dtype=float) * 1e3
         d = 2.0 * np.asarray(r["damping_ratio"], dtype=float) * np.sqrt(k * m)
         traj = np.array([tr["start_x_mm"] * 1e-3, tr["start_time_s"], tr["ramp_time_s"], tr["cruise_time_s"],
@@ -85,17 +90,6 @@ def robot_accel(x, v, p, pd, force, m, k, d):
     return (k * (p - x) + d * (pd - v) + force) / m
 
 
-@njit(cache=True, inline="always")
-def eval_poly(coef, s, col):
-    """Value at s in [0, 1] of the input polynomial ``sum_i coef[i, col] s**i`` over a step."""
-    val = 0.0
-    sp = 1.0
-    for i in range(coef.shape[0]):
-        val += coef[i, col] * sp
-        sp *= s
-    return val
-
-
 @njit(cache=True)
 def robot_advance(state, step, n, dt, m, k, d, traj, force_poly, work):
     """Advance ``state`` = [[x], [v]] (2x3) by n micro steps from sample ``step``; the coupling
@@ -138,4 +132,4 @@ def commanded(t: np.ndarray, traj: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["RobotParams", "base_motion", "robot_advance", "robot_accel", "initial_state", "commanded",
-           "trajectory_end", "eval_poly"]
+           "trajectory_end"]

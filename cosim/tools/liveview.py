@@ -22,10 +22,11 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from cosim import codec, records, timeseries
+from cosim.observer import RERUN_SINKS as SINKS
+from workpiece_node.cutting import CutParams
 
 BATCH = 4096
 HOLD = 65536  # accepted steps kept waiting for a participant that sends none, before dropping them
-SINKS = ("spawn", "connect", "save", "serve")
 
 
 # entity path -> time-series column, in the paper's numbering and naming
@@ -274,13 +275,8 @@ class RerunView:
             self.flush()
 
     def _log_block(self, sc: dict[str, Any]) -> None:
-        wp, cut, tool = sc["workpiece"], sc["cutting"], sc["tool"]
-        radius = tool["diameter_mm"] * 0.5e-3
-        face = radius - cut["radial_depth_mm"] * 1e-3
-        width = wp["width_mm"] * 1e-3
-        length = wp["length_mm"] * 1e-3
-        y0 = face if cut["mode"] == "up" else -face - width
-        ap = cut["axial_depth_mm"] * 1e-3
+        c = CutParams.from_scenario(sc)
+        radius, length, width, ap, y0 = c.radius, c.block_length, c.block_width, c.axial_depth, c.block_y[0]
         self.rec.log("world/workpiece_block", rr.Boxes3D(mins=[[0.0, y0, 0.0]], sizes=[[length, width, ap]],
                                                          colors=[[150, 150, 160, 120]]), static=True)
         self.rec.log("world/tool", rr.Cylinders3D(lengths=[ap * 2], radii=[radius], centers=[[0.0, 0.0, ap]],
@@ -340,46 +336,4 @@ class RerunView:
         self.rec.disconnect()
 
 
-__all__ = ["RerunView", "open_stream", "blueprint", "SINKS"]
-
-
-class ViewProcess:
-    """The live view of a run as its own, lower-priority process (``cosim view``), started by the
-    master: the view's decoding and the Rerun SDK's threads never hold the master's GIL, and the
-    run's processes get the cores first. Started and subscribed before the run begins."""
-
-    def __init__(self, bus: Any, sink: list[str], connect: list[str], reference: Path | None = None,
-                 timeout_s: float = 60.0) -> None:
-        import subprocess
-        import sys
-        import time
-
-        cmd = [sys.executable, "-m", "cosim.cli", "view", "--run", bus.run, "--rerun", *sink]
-        for endpoint in connect:
-            cmd += ["--connect", endpoint]
-        if reference is not None:
-            cmd += ["--reference", str(reference)]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        deadline = time.monotonic() + timeout_s
-        while not bus.alive(bus.key("viewer", "alive/*"), timeout_s=0.2):
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"the view process exited with code {self.proc.returncode}")
-            if time.monotonic() > deadline:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
-                raise RuntimeError(f"the view process did not join run {bus.run!r} within {timeout_s:g} s")
-            time.sleep(0.1)
-
-    def close(self, timeout_s: float = 120.0) -> None:
-        """Wait for the view to write out what it has (it ends at the run's stop message)."""
-        import subprocess
-
-        try:
-            self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=10)
+__all__ = ["RerunView", "open_stream", "blueprint"]

@@ -12,7 +12,7 @@ in batches. Chunks are small (256 KiB) and flushed as they close, so a kill -9 a
 leaves every complete chunk readable; ``cosim recover`` rewrites such a file as a valid, indexed
 one.
 
-Every reader here reads through :mod:`cosim.mcapscan`: a damaged record (flipped bytes, a zeroed
+Every reader here reads through :mod:`cosim.tools.mcapscan`: a damaged record (flipped bytes, a zeroed
 block, a cut end) is skipped whole, CRCs checked, and reading carries on with the intact records
 after it. What each reader then does with a gap: ``recover`` keeps every intact message, the
 metadata, schemas and attachments, and says what it saved and dropped per channel; ``export``,
@@ -42,7 +42,7 @@ from mcap.writer import CompressionType, Writer
 
 import schemas
 from cosim import __version__
-from cosim.mcapscan import McapScan, NotMcapError
+from cosim.tools.mcapscan import McapScan, NotMcapError
 
 CHUNK_BYTES = 256 * 1024
 COMPRESSION = CompressionType.LZ4
@@ -674,11 +674,6 @@ def export(path: str | Path, csv_dir: str | Path | None = None, parquet_dir: str
         files = out.finish()
         warn_damage(scan, "exported the intact rest")
         return files
-
-
-def export_csv(path: str | Path, out_dir: str | Path, parquet: bool = False) -> list[Path]:
-    """One CSV (or Parquet) table per channel (:func:`export`)."""
-    return export(path, None if parquet else out_dir, out_dir if parquet else None)
 
 
 def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
