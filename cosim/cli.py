@@ -37,6 +37,20 @@ def _scenario(args: argparse.Namespace) -> Scenario:
     return load(args.scenario, args.set)
 
 
+def _check_fmu(sc: Scenario) -> None:
+    """An FMU the scenario puts in the robot's place that cannot take it: one line, exit 2,
+    before any output or process is made."""
+    if not sc["robot"]["fmu"]:
+        return
+    from cosim.fmu import FmuError, check
+    from robot_node.participant import RobotParticipant
+
+    try:
+        check(sc["robot"]["fmu"], sc, RobotParticipant)
+    except FmuError as exc:
+        raise UserError(f"robot.fmu: {exc}") from None
+
+
 def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario TOML file, e.g. scenarios/paper.toml")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -256,6 +270,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                                                        ("extrapolation", args.extrapolation),
                                                        ("acceleration", args.acceleration)) if value is not None]
     sc = load(args.scenario, args.set + extra)
+    _check_fmu(sc)
     from cosim import interrupts
     from master_node import harness
 
@@ -378,6 +393,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from cosim.transport import check_run_id, free_port
 
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
+    _check_fmu(sc)
     # the run's key: the user's (COSIM_KEY_FILE, to let other processes join), else a new one
     # per run, handed to each child through a pipe of its own (never argv, env or a file)
     insecure = os.environ.get("COSIM_INSECURE", "").strip().lower() in ("1", "true", "yes")
@@ -769,6 +785,34 @@ def _view_from_bus(args: argparse.Namespace, run: str, view: Any) -> None:
 PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "workpiece": "workpiece_node"}
 
 
+FMU_COMMAND = "fmu"  # cosim fmu FILE.fmu [--role R] + a participant process's options
+
+
+def _serve_fmu(argv: list[str]) -> int:
+    """``cosim fmu FILE.fmu --run R``: an FMU served as a participant process in a role."""
+    from cosim.fmu import FmuError, FmuParticipant, describe, match
+    from cosim.node import main as node_main
+    from robot_node.participant import RobotParticipant
+    from workpiece_node.participant import WorkpieceParticipant
+
+    roles: dict[str, Any] = {"robot": RobotParticipant, "workpiece": WorkpieceParticipant}
+    ap = _Parser(prog="cosim fmu", add_help=False, description="An FMI 2.0 co-simulation FMU as a participant "
+                 "process (docs/fmu.md); the other options are a participant process's (--run, --connect, ...)")
+    ap.add_argument("file", help="the FMU")
+    ap.add_argument("--role", default="robot", choices=tuple(roles), help="the role it takes (default robot)")
+    if argv in ([], ["--help"], ["-h"]):
+        ap.print_help()
+        return 0 if argv else 2
+    args, rest = ap.parse_known_args(argv)
+    role = roles[args.role]
+    try:
+        match(describe(args.file), role)  # the ports now; the scheme once the master's scenario arrives
+    except FmuError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return node_main(rest, args.role, role, lambda sc: FmuParticipant(args.file, sc, role))
+
+
 def _process_command(name: str, argv: Sequence[str]) -> int:
     from cosim import interrupts
 
@@ -777,6 +821,8 @@ def _process_command(name: str, argv: Sequence[str]) -> int:
 
 
 def _run_process(name: str, argv: list[str]) -> int:
+    if name == FMU_COMMAND:
+        return _serve_fmu(argv)
     if name == "master":
         from master_node.process import main as master_main
 
@@ -784,9 +830,10 @@ def _run_process(name: str, argv: list[str]) -> int:
     from cosim.node import main as node_main
 
     if name == "robot":
+        from cosim.fmu import factory
         from robot_node.participant import RobotParticipant
 
-        return node_main(argv, "robot", RobotParticipant, RobotParticipant.from_scenario)
+        return node_main(argv, "robot", RobotParticipant, factory(RobotParticipant))
     from workpiece_node.participant import WorkpieceParticipant
 
     return node_main(argv, "workpiece", WorkpieceParticipant, WorkpieceParticipant.from_scenario)
@@ -935,6 +982,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name in PROCESS_COMMANDS:
         sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",
                        add_help=False)
+    sub.add_parser(FMU_COMMAND, help="an FMI 2.0 co-simulation FMU as a participant process: cosim fmu FILE.fmu --run R "
+                   "[--role robot|workpiece] [--connect EP ...] (docs/fmu.md)", add_help=False)
     return p
 
 
@@ -952,7 +1001,7 @@ def _keep_warning(message: Warning | str, category: type[Warning], filename: str
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in PROCESS_COMMANDS:
+    if argv and (argv[0] in PROCESS_COMMANDS or argv[0] == FMU_COMMAND):
         return _process_command(argv[0], argv[1:])
     warnings.showwarning = _keep_warning
     _WARNINGS.clear()

@@ -94,6 +94,9 @@ SPEC: dict[str, dict[str, Field]] = {
         "mass_kg": _f(0, 1e5, "kg", doc="robot point mass (half the tool mass is added to it)"),
         "stiffness_N_mm": _v3(*STIFFNESS, doc="Cartesian stiffness to the commanded base, x/y/z"),
         "damping_ratio": _ratio("modal damping ratio per axis"),
+        "fmu": Field("str", default="", doc="an FMI 2.0 co-simulation FMU in the native robot's place (docs/fmu.md); "
+                     "a path relative to the scenario file (from --set: to the working directory); empty: the native "
+                     "model"),
     },
     "tool": {
         "diameter_mm": _f(0, 200, "mm"),
@@ -209,7 +212,9 @@ class Scenario:
         data = copy.deepcopy(self.data)
         for item in assignments:
             apply_override(data, item)
-        return Scenario(validate(data, self.source), self.source, self.text, self.overrides + list(assignments))
+        checked = validate(data, self.source)
+        _resolve_files(checked)
+        return Scenario(checked, self.source, self.text, self.overrides + list(assignments))
 
 
 def _fmt(value: Any) -> str:
@@ -386,13 +391,29 @@ def load(path: str | Path, overrides: list[str] | None = None) -> Scenario:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: not valid TOML: {exc}") from None
+    robot = raw.get("robot")
+    if isinstance(robot, dict) and isinstance(robot.get("fmu"), str) and robot["fmu"]:
+        robot["fmu"] = str(p.parent / robot["fmu"])  # the file's own paths are relative to it
     for item in overrides or []:
         apply_override(raw, item)
     try:
         data = validate(raw, str(p))
+        _resolve_files(data)
     except ScenarioError as exc:
         raise ScenarioError(f"{p}: {exc}") from None
     return Scenario(data, str(p), text, list(overrides or []))
+
+
+def _resolve_files(data: dict[str, dict[str, Any]]) -> None:
+    """Files a scenario names, made absolute (a participant process elsewhere on this host reads
+    the same file) and checked to exist where the scenario is loaded; not in :func:`validate`,
+    which also checks a scenario received over the bus, on a host that may not hold the file."""
+    path = data["robot"]["fmu"]
+    if path:
+        resolved = Path(path).resolve()
+        if not resolved.is_file():
+            raise _bad("robot.fmu", path, "an FMU file (no such file)")
+        data["robot"]["fmu"] = str(resolved)
 
 
 def parse_value(text: str) -> Any:

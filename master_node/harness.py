@@ -39,7 +39,10 @@ def participant_class(role: str) -> type[Participant]:
 
 
 def load_participant(role: str, sc: Scenario) -> Participant:
-    return participant_class(role).from_scenario(sc)  # type: ignore[attr-defined,no-any-return]
+    """The role's native model, or the FMU its scenario section names (cosim.fmu)."""
+    from cosim.fmu import factory
+
+    return factory(participant_class(role))(sc)
 
 
 @dataclass

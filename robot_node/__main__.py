@@ -6,10 +6,12 @@ from cosim import interrupts
 
 
 def _main() -> int:
+    from cosim.fmu import factory
     from cosim.node import main  # after the signal handlers: Ctrl-C while importing is one line too
     from robot_node.participant import RobotParticipant
 
-    return main(sys.argv[1:], "robot", RobotParticipant, RobotParticipant.from_scenario)
+    # the scenario's [robot] fmu, if it names one, takes the native model's place
+    return main(sys.argv[1:], "robot", RobotParticipant, factory(RobotParticipant))
 
 
 if __name__ == "__main__":

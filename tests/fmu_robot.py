@@ -1,0 +1,108 @@
+"""Our robot model (robot_node/model.py) as an FMI 2.0 co-simulation FMU, built by the tests with
+``pythonfmu build -f tests/fmu_robot.py``: the same equations and the same Newmark micro step,
+integrated inside ``doStep`` with the force held constant over the communication step (an FMU
+without ``canInterpolateInputs``). The FMU imports robot_node and cosim from the Python it runs
+in (pythonfmu runs the slave in the host's interpreter); to ship it elsewhere, add them to the
+build as project files.
+
+Parameters are named like the scenario keys they come from (cosim.fmu sets them); ``position``,
+``velocity`` and ``force`` are 3-vectors by the ``name[1..3]`` convention; the robot's time-series
+columns and ``interface_work_J`` are local variables of the same names.
+"""
+
+import numpy as np
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
+
+from cosim.scenario import Scenario
+from robot_node.model import RobotParams, base_motion, initial_state, robot_advance
+
+AXES = ("x", "y", "z")
+SCALARS = ("robot.mass_kg", "tool.mass_kg", "trajectory.start_x_mm", "trajectory.start_time_s",
+           "trajectory.ramp_time_s", "trajectory.cruise_time_s", "cutting.feed_per_tooth_mm",
+           "cutting.spindle_speed_rpm", "scenario.micro_step_s")
+VECTORS = ("robot.stiffness_N_mm", "robot.damping_ratio")
+COLUMNS = ("q1_m", "q2_m", "q3_m", "q4_m", "q5_m", "q6_m", "vr_x_m_s", "vr_y_m_s", "vr_z_m_s")
+
+
+class CosimRobot(Fmi2Slave):
+    author = "cosim-milling tests"
+    description = "robot point mass on a spring/damper to the commanded base (robot_node.model)"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.par = {name: 1.0 for name in SCALARS} | {name: [0.1, 0.1, 0.1] for name in VECTORS}
+        self.par["tool.flutes"] = 2
+        self.force = np.zeros(3)
+        self.work = np.zeros(1)
+        self.state = np.zeros((2, 3))
+        self.step = 0
+        self.params = None
+        tunable = {"causality": Fmi2Causality.parameter, "variability": Fmi2Variability.tunable}
+        for name in SCALARS:
+            self.register_variable(Real(name, getter=self._get(name), setter=self._set(name), **tunable))
+        for name in VECTORS:
+            for i in range(3):
+                self.register_variable(Real(f"{name}[{i + 1}]", getter=self._get(name, i),
+                                            setter=self._set(name, i), **tunable))
+        self.register_variable(Integer("tool.flutes", getter=self._get("tool.flutes"),
+                                       setter=self._set("tool.flutes"), **tunable))
+        for i in range(3):
+            self.register_variable(Real(f"force[{i + 1}]", causality=Fmi2Causality.input,
+                                        getter=lambda i=i: float(self.force[i]),
+                                        setter=lambda v, i=i: self.force.__setitem__(i, v)))
+        for port, row in (("position", 0), ("velocity", 1)):
+            for i in range(3):
+                self.register_variable(Real(f"{port}[{i + 1}]", causality=Fmi2Causality.output,
+                                            getter=lambda row=row, i=i: float(self.state[row, i])))
+        for j, column in enumerate(COLUMNS):
+            self.register_variable(Real(column, causality=Fmi2Causality.local, getter=lambda j=j: self._observe()[j]))
+        self.register_variable(Real("interface_work_J", causality=Fmi2Causality.local,
+                                    getter=lambda: float(self.work[0])))
+
+    def _get(self, name, i=None):
+        return (lambda: self.par[name]) if i is None else (lambda: self.par[name][i])
+
+    def _set(self, name, i=None):
+        def put(value):
+            if i is None:
+                self.par[name] = value
+            else:
+                self.par[name][i] = value
+        return put
+
+    def _section(self, section):
+        return {key.split(".", 1)[1]: value for key, value in self.par.items() if key.startswith(section + ".")}
+
+    def exit_initialization_mode(self):
+        sc = Scenario({s: self._section(s) for s in ("robot", "tool", "trajectory", "cutting")})
+        self.params = RobotParams.from_scenario(sc)  # the model's own SI conversion
+        self.dt = float(self.par["scenario.micro_step_s"])
+        self.state = initial_state(self.params)
+        self.step = 0
+
+    def do_step(self, current_time, step_size):
+        p = self.params
+        n = round(step_size / self.dt)
+        step = round(current_time / self.dt)
+        robot_advance(self.state, step, n, self.dt, p.mass, p.stiffness, p.damping, p.trajectory,
+                      self.force[None, :].copy(), self.work)
+        self.step = step + n
+        return True
+
+    def _observe(self):
+        if self.params is None:
+            return [0.0] * len(COLUMNS)
+        base = base_motion(self.step * self.dt, self.params.trajectory)[0]
+        x, v = self.state
+        return [x[0] - base, x[1], x[2], base, 0.0, 0.0, v[0], v[1], v[2]]
+
+    # the model's state is more than its variables: the arrays, the step, the last step's work
+    def _get_fmu_state(self):
+        return {"state": self.state.tolist(), "step": self.step, "work": float(self.work[0]),
+                "force": self.force.tolist()}
+
+    def _set_fmu_state(self, state):
+        self.state = np.array(state["state"], dtype=np.float64)
+        self.step = state["step"]
+        self.work[0] = state["work"]
+        self.force = np.array(state["force"], dtype=np.float64)
