@@ -17,8 +17,11 @@ import pytest
 pytest.importorskip("fmpy")
 pytest.importorskip("pythonfmu")
 
+from test_distributed import Procs, wait_all  # noqa: E402
+
 from cosim import scenario  # noqa: E402
 from cosim.fmu import FmuError, FmuParticipant  # noqa: E402
+from cosim.transport import free_port  # noqa: E402
 from master_node import harness  # noqa: E402
 from robot_node.participant import RobotParticipant  # noqa: E402
 
@@ -124,19 +127,26 @@ def test_fmu_robot_agrees_with_the_native_one_within_its_input_hold_error(fmus: 
     accumulating: |dx| <~ max|dF| h^2 / (12 m) with dF the force's change over one step. The
     difference is measured against that bound, and against an FMU with a 1 % stiffer y axis (a
     wrong model must differ far more than the bound)."""
+    dx = {}
+    for h in (1e-4, 2e-4):
+        sets = ("cosim.scheme=gauss-seidel", "cosim.extrapolation=1", f"cosim.macro_step_s={h}")
+        native = _run(tmp_path, f"native-{h}", *sets)
+        fmu = _run(tmp_path, f"fmu-{h}", *sets, f"robot.fmu={fmus['robot']}")
+        sc = scenario.load(SHORT, [*RUN, *sets])
+        m = sc["robot"]["mass_kg"] + 0.5 * sc["tool"]["mass_kg"]
+        force = np.stack([native[0][f"f_{a}_N"] for a in "xyz"], axis=1)
+        bound = np.abs(np.diff(force, axis=0)).max() * h**2 / (12 * m)
+        dx[h] = max(np.abs(fmu[0][q] - native[0][q]).max() for q in ("q1_m", "q2_m", "q3_m"))
+        # measured: 3.2e-10 m against a bound of 2.3e-10 m at h = 1e-4 s (the workpiece's
+        # reaction to the changed force adds to the robot's own error)
+        assert 0 < dx[h] < 3 * bound, (h, dx[h], bound)
+    assert 3.5 < dx[2e-4] / dx[1e-4] < 4.5, dx  # second order in h, as derived (measured 4.03)
     sets = ("cosim.scheme=gauss-seidel", "cosim.extrapolation=1")
     native = _run(tmp_path, "native", *sets)
-    fmu = _run(tmp_path, "fmu", *sets, f"robot.fmu={fmus['robot']}")
-    sc = scenario.load(SHORT, [*RUN, *sets])
-    m = sc["robot"]["mass_kg"] + 0.5 * sc["tool"]["mass_kg"]
-    force = np.stack([native[0][f"f_{a}_N"] for a in "xyz"], axis=1)
-    bound = np.abs(np.diff(force, axis=0)).max() * sc.macro_step**2 / (12 * m)
-    dx = max(np.abs(fmu[0][q] - native[0][q]).max() for q in ("q1_m", "q2_m", "q3_m"))
-    assert 0 < dx < 4 * bound, (dx, bound)
     wrong = scenario.load(SHORT, [*RUN, *sets, "robot.stiffness_N_mm=[301.0, 1951.32, 1652.0]"])
     bad = _run(tmp_path, "wrong", *sets, robot=FmuParticipant(fmus["robot"], wrong, RobotParticipant))
     dx_wrong = np.abs(bad[0]["q2_m"] - native[0]["q2_m"]).max()
-    assert dx_wrong > 100 * dx, (dx_wrong, dx)
+    assert dx_wrong > 100 * dx[1e-4], (dx_wrong, dx)  # measured: 1.9e-7 m, 580 times the hold's
 
 
 def test_fmu_robot_as_its_own_process_is_bit_identical_to_in_process(fmus: dict[str, Path], tmp_path: Path) -> None:
@@ -144,11 +154,37 @@ def test_fmu_robot_as_its_own_process_is_bit_identical_to_in_process(fmus: dict[
     (master, robot, workpiece: three processes over Zenoh on loopback)."""
     sets = (*RUN, "cosim.scheme=iterative", f"robot.fmu={fmus['robot']}")
     out = tmp_path / "launch"
-    proc = _cli("launch", str(SHORT), "--out", str(out), "--quiet", "--no-record", *(x for kv in sets for x in ("--set", kv)))
+    proc = _cli("launch", str(SHORT), "--out", str(out), "--quiet", "--no-record",
+                *(x for kv in sets for x in ("--set", kv)))
     assert proc.returncode == 0, proc.stderr[-2000:]
     inproc = _run(tmp_path, "inproc", "cosim.scheme=iterative", f"robot.fmu={fmus['robot']}")
     _same((np.load(out / "timeseries.npy"), np.load(out / "iterations.npy")), inproc)
     assert json.loads((out / "summary.json").read_text())["status"] == "ok"
+
+
+def test_cosim_fmu_serves_the_fmu_as_a_participant_process(fmus: dict[str, Path], tmp_path: Path) -> None:
+    """master, ``cosim fmu FILE --run R`` and the workpiece node, started by hand and wired as
+    launch wires them: the FMU file on the command line, the scenario (no fmu key) from the master."""
+    procs = Procs(tmp_path)
+    sets = [x for kv in (*RUN, "cosim.scheme=parallel-iterative", "cosim.acceleration=iqn-ils")
+            for x in ("--set", kv)]
+    master, own = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "out"
+    try:
+        ps = {"master": procs.start("master", "-m", "master_node", str(SHORT), "--out", str(out), "--run", "fmu-r",
+                                    "--listen", master, "--quiet", *sets),
+              "robot": procs.start("robot", "-m", "cosim.cli", "fmu", str(fmus["robot"]), "--run", "fmu-r",
+                                   "--connect", master, "--listen", own),
+              "workpiece": procs.start("workpiece", "-m", "workpiece_node", "--run", "fmu-r", "--connect", master,
+                                       "--connect", own)}
+        codes = wait_all(ps, 180)
+        assert codes == {"master": 0, "robot": 0, "workpiece": 0}, procs.log("master")[-2000:] + procs.log("robot")
+    finally:
+        procs.cleanup()
+    sc = scenario.load(SHORT, [*RUN, "cosim.scheme=parallel-iterative", "cosim.acceleration=iqn-ils"])
+    inproc = _run(tmp_path, "inproc", "cosim.scheme=parallel-iterative", "cosim.acceleration=iqn-ils",
+                  robot=FmuParticipant(fmus["robot"], sc, RobotParticipant))
+    _same((np.load(out / "timeseries.npy"), np.load(out / "iterations.npy")), inproc)
 
 
 def test_bad_fmus_are_one_line_and_exit_2(fmus: dict[str, Path], tmp_path: Path) -> None:
