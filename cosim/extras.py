@@ -6,7 +6,7 @@ from __future__ import annotations
 import importlib.util
 
 # module -> the extra that installs it
-EXTRAS = {"rerun": "view", "matplotlib": "report", "pyarrow": "export"}
+EXTRAS = {"rerun": "view", "matplotlib": "report", "pyarrow": "export", "fmpy": "fmu"}
 
 
 class MissingExtraError(Exception):

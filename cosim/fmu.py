@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from cosim.extras import missing
 from cosim.participant import Participant, Port
 from cosim.scenario import Scenario
 
@@ -76,11 +77,11 @@ class Description:
 
 def describe(path: str | Path) -> Description:
     """Read and check ``path``'s model description; :class:`FmuError` names what is wrong."""
-    try:
-        from fmpy import read_model_description
-    except ImportError:
-        raise FmuError(f"{path}: FMU participants need fmpy, not installed: python -m pip install "
-                       f"'cosim-milling[fmu]'") from None
+    problem = missing("fmpy")
+    if problem:
+        raise FmuError(f"{path}: an FMU participant {problem}")
+    from fmpy import read_model_description
+
     p = Path(path)
     if not p.is_file():
         raise FmuError(f"{path}: no such FMU file")

@@ -103,6 +103,9 @@ def _check_scenarios(a: Run, b: Run) -> None:
             if spec.default is not REQUIRED:
                 sa.setdefault(key, spec.default)
                 sb.setdefault(key, spec.default)
+        # which implementation stands in a role (an FMU, cosim.fmu) is what a comparison measures
+        sa.pop("fmu", None)
+        sb.pop("fmu", None)
         if section == "scenario":
             steps = ("micro_step_s", "micro_steps_per_revolution") if converged else ()
             for key in ("name", "description", *steps):

@@ -1,4 +1,4 @@
-"""The optional dependencies (pyproject extras view, report, export): `pip install .` and the node
+"""The optional dependencies (pyproject extras view, report, export, fmu): `pip install .` and the node
 image leave them out, so `cosim launch` and its recording must run without them, and a command
 that needs one says which extra to install (one line, exit 2)."""
 
@@ -60,6 +60,7 @@ def test_launch_records_without_the_extras(tmp_path: Path) -> None:
     (["report", "DIR"], "report"),
     (["export", "run.mcap", "--csv", "out"], "export"),
     (["replay", "run.mcap", "--rerun", "save", "v.rrd"], "view"),
+    (["run", str(ROOT / "scenarios/short.toml"), "--out", "o", "--set", "robot.fmu=x.fmu"], "fmu"),
 ])
 def test_a_command_without_its_extra_is_one_line_exit_2(argv: list[str], extra: str, tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch,
@@ -69,6 +70,7 @@ def test_a_command_without_its_extra_is_one_line_exit_2(argv: list[str], extra: 
                         lambda name, *a: None if name in extras.EXTRAS else real(name, *a))
     monkeypatch.chdir(tmp_path)
     (tmp_path / "DIR").mkdir()
+    (tmp_path / "x.fmu").write_bytes(b"")
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and f"pip install 'cosim-milling[{extra}]'" in err, err
