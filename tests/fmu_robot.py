@@ -10,6 +10,8 @@ Parameters are named like the scenario keys they come from (cosim.fmu sets them)
 columns and ``interface_work_J`` are local variables of the same names.
 """
 
+from pathlib import Path
+
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 
@@ -21,6 +23,7 @@ SCALARS = ("robot.mass_kg", "tool.mass_kg", "trajectory.start_x_mm", "trajectory
            "trajectory.ramp_time_s", "trajectory.cruise_time_s", "cutting.feed_per_tooth_mm",
            "cutting.spindle_speed_rpm", "scenario.micro_step_s")
 VECTORS = ("robot.stiffness_N_mm", "robot.damping_ratio")
+UNITS = {"position": "m", "velocity": "m/s", "force": "N"}
 COLUMNS = ("q1_m", "q2_m", "q3_m", "q4_m", "q5_m", "q6_m", "vr_x_m_s", "vr_y_m_s", "vr_z_m_s")
 
 
@@ -37,6 +40,7 @@ class CosimRobot(Fmi2Slave):
         self.state = np.zeros((2, 3))
         self.step = 0
         self.params = None
+        self.obs = [0.0] * len(COLUMNS)
         tunable = {"causality": Fmi2Causality.parameter, "variability": Fmi2Variability.tunable}
         for name in SCALARS:
             self.register_variable(Real(name, getter=self._get(name), setter=self._set(name), **tunable))
@@ -55,7 +59,7 @@ class CosimRobot(Fmi2Slave):
                 self.register_variable(Real(f"{port}[{i + 1}]", causality=Fmi2Causality.output,
                                             getter=lambda row=row, i=i: float(self.state[row, i])))
         for j, column in enumerate(COLUMNS):
-            self.register_variable(Real(column, causality=Fmi2Causality.local, getter=lambda j=j: self._observe()[j]))
+            self.register_variable(Real(column, causality=Fmi2Causality.local, getter=lambda j=j: self.obs[j]))
         self.register_variable(Real("interface_work_J", causality=Fmi2Causality.local,
                                     getter=lambda: float(self.work[0])))
 
@@ -79,6 +83,7 @@ class CosimRobot(Fmi2Slave):
         self.dt = float(self.par["scenario.micro_step_s"])
         self.state = initial_state(self.params)
         self.step = 0
+        self._observe()
 
     def do_step(self, current_time, step_size):
         p = self.params
@@ -87,14 +92,14 @@ class CosimRobot(Fmi2Slave):
         robot_advance(self.state, step, n, self.dt, p.mass, p.stiffness, p.damping, p.trajectory,
                       self.force[None, :].copy(), self.work)
         self.step = step + n
+        self._observe()
         return True
 
     def _observe(self):
-        if self.params is None:
-            return [0.0] * len(COLUMNS)
+        """The time-series columns at the current step (as RobotParticipant.observe)."""
         base = base_motion(self.step * self.dt, self.params.trajectory)[0]
         x, v = self.state
-        return [x[0] - base, x[1], x[2], base, 0.0, 0.0, v[0], v[1], v[2]]
+        self.obs = [x[0] - base, x[1], x[2], base, 0.0, 0.0, v[0], v[1], v[2]]
 
     # the model's state is more than its variables: the arrays, the step, the last step's work
     def _get_fmu_state(self):
@@ -106,3 +111,38 @@ class CosimRobot(Fmi2Slave):
         self.step = state["step"]
         self.work[0] = state["work"]
         self.force = np.array(state["force"], dtype=np.float64)
+        self._observe()
+
+
+def build(out: Path, *options: str, units: dict[str, str] = UNITS) -> Path:
+    """``pythonfmu build`` of this file into ``out`` (``options``: pythonfmu's, e.g.
+    ``--handle-state``), then the port units written into its model description (pythonfmu 0.7.0
+    has no unit attribute); returns the FMU's path. For the tests and bench/bench_fmu.py."""
+    import subprocess
+    import sys
+    import zipfile
+    from xml.etree import ElementTree
+
+    out.mkdir(parents=True, exist_ok=True)
+    subprocess.run([sys.executable, "-m", "pythonfmu", "build", "-f", __file__, "-d", str(out), *options],
+                   check=True, capture_output=True, timeout=120)
+    fmu = out / "CosimRobot.fmu"
+    with zipfile.ZipFile(fmu) as z:
+        members = {name: z.read(name) for name in z.namelist()}
+    root = ElementTree.fromstring(members["modelDescription.xml"])
+    defs = ElementTree.Element("UnitDefinitions")
+    for unit in sorted(set(units.values())):
+        ElementTree.SubElement(defs, "Unit", name=unit)
+    cosim = root.find("CoSimulation")
+    assert cosim is not None
+    root.insert(list(root).index(cosim) + 1, defs)  # where the FMI 2.0 schema wants it
+    for var in root.iter("ScalarVariable"):
+        port = var.get("name", "").split("[")[0]
+        real = var.find("Real")
+        if port in units and real is not None:
+            real.set("unit", units[port])
+    members["modelDescription.xml"] = ElementTree.tostring(root, encoding="utf-8", xml_declaration=True)
+    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    return fmu

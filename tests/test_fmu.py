@@ -1,6 +1,6 @@
 """FMU participants (cosim.fmu) with real FMUs: our robot model packaged by pythonfmu
-(tests/fmu_robot.py), built once per session, run under fmpy in the robot's place, in process and
-as its own OS process over Zenoh."""
+(tests/fmu_robot.py), built once per session (0.2 s each), run under fmpy in the robot's place, in
+process and as its own OS process over Zenoh."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import subprocess
 import sys
 import zipfile
 from pathlib import Path
-from xml.etree import ElementTree
 
 import numpy as np
 import pytest
@@ -17,6 +16,7 @@ import pytest
 pytest.importorskip("fmpy")
 pytest.importorskip("pythonfmu")
 
+from fmu_robot import UNITS, build  # noqa: E402
 from test_distributed import Procs, wait_all  # noqa: E402
 
 from cosim import scenario  # noqa: E402
@@ -30,40 +30,14 @@ SHORT = ROOT / "scenarios" / "short.toml"
 PY = sys.executable
 # 0.2 s of the short scenario at h = 1e-4 s: the ramp and the entry into the cut near 0.10 s
 RUN = ("scenario.duration_s=0.2", "cosim.macro_step_s=1e-4")
-UNITS = {"position": "m", "velocity": "m/s", "force": "N"}
-
-
-def _build(out: Path, *options: str, units: dict[str, str] = UNITS) -> Path:
-    """``pythonfmu build`` of tests/fmu_robot.py, then the port units written into its model
-    description (pythonfmu 0.7.0 has no unit attribute)."""
-    out.mkdir(parents=True, exist_ok=True)
-    subprocess.run([PY, "-m", "pythonfmu", "build", "-f", str(ROOT / "tests" / "fmu_robot.py"), "-d", str(out),
-                    *options], check=True, capture_output=True, timeout=120)
-    fmu = out / "CosimRobot.fmu"
-    with zipfile.ZipFile(fmu) as z:
-        members = {name: z.read(name) for name in z.namelist()}
-    root = ElementTree.fromstring(members["modelDescription.xml"])
-    defs = ElementTree.Element("UnitDefinitions")
-    for unit in sorted(set(units.values())):
-        ElementTree.SubElement(defs, "Unit", name=unit)
-    root.insert(list(root).index(root.find("CoSimulation")) + 1, defs)  # the schema's order
-    for var in root.iter("ScalarVariable"):
-        port = var.get("name", "").split("[")[0]
-        if port in units:
-            var.find("Real").set("unit", units[port])  # type: ignore[union-attr]
-    members["modelDescription.xml"] = ElementTree.tostring(root, encoding="utf-8", xml_declaration=True)
-    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as z:
-        for name, data in members.items():
-            z.writestr(name, data)
-    return fmu
 
 
 @pytest.fixture(scope="session")
 def fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     base = tmp_path_factory.mktemp("fmus")
-    return {"robot": _build(base / "state", "--handle-state"),  # canGetAndSetFMUstate
-            "stateless": _build(base / "stateless"),  # pythonfmu's default: no state get/set
-            "mm": _build(base / "mm", "--handle-state", units=dict(UNITS, position="mm"))}
+    return {"robot": build(base / "state", "--handle-state"),  # canGetAndSetFMUstate
+            "stateless": build(base / "stateless"),  # pythonfmu's default: no state get/set
+            "mm": build(base / "mm", "--handle-state", units=dict(UNITS, position="mm"))}
 
 
 def _run(tmp: Path, name: str, *sets: str, robot: object = None) -> tuple[np.ndarray, np.ndarray]:
