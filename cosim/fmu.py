@@ -102,8 +102,12 @@ def describe(path: str | Path) -> Description:
 
 
 def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
+    """One line of an exception's text: fmpy's validation errors list their problems on the lines
+    after a heading, so the first of them joins it."""
+    lines = [line.strip().lstrip("- ") for line in str(exc).strip().splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    return f"{lines[0]} {lines[1]}" if lines[0].endswith(":") and len(lines) > 1 else lines[0]
 
 
 def _ports(path: str | Path, md: Any, causality: str) -> dict[str, tuple[Port, list[int]]]:

@@ -5,6 +5,7 @@ process and as its own OS process over Zenoh."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import zipfile
@@ -167,8 +168,22 @@ def test_bad_fmus_are_one_line_and_exit_2(fmus: dict[str, Path], tmp_path: Path)
     empty = tmp_path / "empty.fmu"
     with zipfile.ZipFile(empty, "w") as z:
         z.writestr("readme.txt", "no model description")
+    with zipfile.ZipFile(fmus["robot"]) as z:
+        members = {name: z.read(name) for name in z.namelist()}
+    xml = members["modelDescription.xml"]
+    variants = {  # our FMU with its co-simulation element made model exchange: valid, and invalid
+        "exchange": re.sub(rb"<CoSimulation [^>]*/>", b'<ModelExchange modelIdentifier="CosimRobot"/>', xml),
+        "broken": xml.replace(b"<CoSimulation ", b"<ModelExchange "),  # co-simulation attributes left on it
+    }
+    for variant, description in variants.items():
+        with zipfile.ZipFile(tmp_path / f"{variant}.fmu", "w") as z:
+            for name, data in members.items():
+                z.writestr(name, description if name == "modelDescription.xml" else data)
+    exchange, broken = tmp_path / "exchange.fmu", tmp_path / "broken.fmu"
     cases = {
         str(text): "not an FMU (not a zip archive)",
+        str(broken): "not an FMU (Failed to validate modelDescription.xml: ERROR (line 3",
+        str(exchange): "no co-simulation interface (a model-exchange FMU)",
         str(empty): "not an FMU",
         str(fmus["mm"]): "output port position[1..3] in mm: the robot role expects position[1..3] in m",
         str(tmp_path / "missing.fmu"): "robot.fmu = ",
