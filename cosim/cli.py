@@ -800,14 +800,14 @@ def _serve_fmu(argv: list[str]) -> int:
                  "process (docs/fmu.md); the other options are a participant process's (--run, --connect, ...)")
     ap.add_argument("file", help="the FMU")
     ap.add_argument("--role", default="robot", choices=tuple(roles), help="the role it takes (default robot)")
-    if argv in ([], ["--help"], ["-h"]):
+    if argv in (["--help"], ["-h"]):
         ap.print_help()
-        return 0 if argv else 2
-    args, rest = ap.parse_known_args(argv)
-    role = roles[args.role]
+        return 0
     try:
+        args, rest = ap.parse_known_args(argv)
+        role = roles[args.role]
         match(describe(args.file), role)  # the ports now; the scheme once the master's scenario arrives
-    except FmuError as exc:
+    except (UserError, FmuError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return node_main(rest, args.role, role, lambda sc: FmuParticipant(args.file, sc, role))

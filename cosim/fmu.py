@@ -4,7 +4,8 @@ An FMU takes the place of a role (today ``robot`` or ``workpiece``): it has that
 ports and time-series columns, so the master, the node and the records cannot tell it from the
 native model. What the FMU's model description must say (docs/fmu.md):
 
-- **ports**: its variables of causality ``input`` / ``output`` (type Real). A vector port is one
+- **ports**: its variables of causality ``input`` / ``output`` (type Real), but for the outputs
+  that fill a column or give the interface work (below). A vector port is one
   scalar per component named ``name[1]``, ``name[2]``, ... (FMI's structured naming, 1-based,
   no gaps); a name without an index is a port of size 1. Every component carries the port's unit
   (``unit`` or its declared type's), the unit the role expects (``m``, ``m/s``, ``N``). The ports
@@ -51,15 +52,16 @@ import numpy as np
 
 from cosim.extras import missing
 from cosim.participant import Participant, Port
-from cosim.scenario import Scenario
+from cosim.scenario import Scenario, ScenarioError
 
 ITERATIVE = ("iterative", "parallel-iterative")  # the schemes that restore states
 WORK = "interface_work_J"
 _INDEXED = re.compile(r"^(.*)\[(\d+)\]$")
 
 
-class FmuError(ValueError):
-    """An FMU that cannot take the role it was given: one line, exit code 2."""
+class FmuError(ScenarioError):
+    """An FMU that cannot take the role it was given: one line, exit code 2 (a scenario's
+    mistake, when the scenario names the FMU; the CLI and the node treat it as one)."""
 
 
 @dataclass(frozen=True)
@@ -160,7 +162,9 @@ def match(desc: Description, role: type[Participant]) -> tuple[list[int], list[i
             have = got[port.name][0]
             if have.size != port.size or have.unit != port.unit:
                 raise FmuError(f"{desc.path}: {kind} port {_spell(have)}: the {role.name} role expects {_spell(port)}")
-        extra = [name for name in got if name not in {p.name for p in expected}]
+        # outputs that fill the role's time-series columns or give the interface work are not ports
+        observed = set(role.columns) | {WORK} if kind == "output" else set()
+        extra = [name for name in got if name not in {p.name for p in expected} and name not in observed]
         if extra:
             raise FmuError(f"{desc.path}: {kind} port {_spell(got[extra[0]][0])} is not one of the {role.name} "
                            f"role's {kind}s ({need})")

@@ -63,7 +63,8 @@ def local_pid(host: str, pid: int, role: str) -> int | None:
         cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
     except OSError:
         return None
-    return pid if role in cmdline else None  # `python -m robot_node ...`, `cosim robot ...`
+    # `python -m robot_node ...`, `cosim robot ...`; an FMU in the role: `cosim fmu FILE ...`
+    return pid if role in cmdline or "cosim fmu " in cmdline or "cosim.cli fmu " in cmdline else None
 
 
 class Watchdog:

@@ -7,7 +7,8 @@ build as project files.
 
 Parameters are named like the scenario keys they come from (cosim.fmu sets them); ``position``,
 ``velocity`` and ``force`` are 3-vectors by the ``name[1..3]`` convention; the robot's time-series
-columns and ``interface_work_J`` are local variables of the same names.
+columns are local variables of the same names, ``interface_work_J`` an output (cosim.fmu: not a
+port, since the role has no such port).
 """
 
 from pathlib import Path
@@ -60,7 +61,7 @@ class CosimRobot(Fmi2Slave):
                                             getter=lambda row=row, i=i: float(self.state[row, i])))
         for j, column in enumerate(COLUMNS):
             self.register_variable(Real(column, causality=Fmi2Causality.local, getter=lambda j=j: self.obs[j]))
-        self.register_variable(Real("interface_work_J", causality=Fmi2Causality.local,
+        self.register_variable(Real("interface_work_J", causality=Fmi2Causality.output,  # an output, not a port
                                     getter=lambda: float(self.work[0])))
 
     def _get(self, name, i=None):
