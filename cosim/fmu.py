@@ -188,7 +188,12 @@ def _parameters(desc: Description, sc: Scenario) -> list[tuple[Any, Any]]:
             if not isinstance(value, list) or not 1 <= index <= len(value):
                 raise FmuError(f"{desc.path}: parameter {name}: scenario key {key} = {value!r} has no component {index}")
             value = value[index - 1]
-        out.append((v, value))
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        fits = {"Real": number, "Integer": number and isinstance(value, int), "Boolean": isinstance(value, bool),
+                "String": isinstance(value, str)}.get(v.type, False)
+        if not fits:
+            raise FmuError(f"{desc.path}: parameter {name} of type {v.type} cannot take the scenario's {key} = {value!r}")
+        out.append((v, float(value) if v.type == "Real" else value))
     return out
 
 
@@ -245,11 +250,7 @@ class FmuParticipant(Participant):
         setters: dict[str, Callable[[list[int], list[Any]], None]] = {
             "Real": fmu.setReal, "Integer": fmu.setInteger, "Boolean": fmu.setBoolean, "String": fmu.setString}
         for v, value in self._params:
-            cast = {"Real": float, "Integer": int, "Boolean": bool, "String": str}.get(v.type)
-            if cast is None or (v.type != "String" and isinstance(value, str)):
-                raise FmuError(f"{self.desc.path}: parameter {v.name} of type {v.type} cannot take the scenario's "
-                               f"value {value!r}")
-            setters[v.type]([v.valueReference], [cast(value)])
+            setters[v.type]([v.valueReference], [value])
         fmu.enterInitializationMode()
         fmu.exitInitializationMode()
         self.step_index = 0

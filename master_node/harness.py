@@ -26,7 +26,8 @@ from cosim.timeseries import INDEX, NAMES, TimeSeriesWriter
 
 FLUSH_S = 1.0  # at most this long between two writes of rows: what a kill -9 can lose
 
-# Which class implements each role; a scenario-level choice later (swap the robot model).
+# Which class implements each role (its ports and columns); an FMU the scenario's section names
+# takes the native model's place (``[robot] fmu``, cosim.fmu).
 PARTICIPANTS = {
     "robot": "robot_node.participant:RobotParticipant",
     "workpiece": "workpiece_node.participant:WorkpieceParticipant",
