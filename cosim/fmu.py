@@ -39,6 +39,8 @@ that do not fit the role) raises :class:`FmuError`: one line naming the file and
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import re
 import shutil
 import tempfile
@@ -223,6 +225,8 @@ class FmuParticipant(Participant):
         self._work = 0.0
         self._params = _parameters(self.desc, sc)
         self._dir = tempfile.mkdtemp(prefix="cosim-fmu-")
+        # the extracted FMU goes with the process, if no one closes this participant (a node does not)
+        atexit.register(shutil.rmtree, self._dir, ignore_errors=True)
         self._fmu: Any = None
         self._state: Any = None
         self.step_index = 0
@@ -314,10 +318,9 @@ class FmuParticipant(Participant):
         if self._state is not None:
             fmu.freeFMUstate(self._state)
             self._state = None
-        try:
+        with contextlib.suppress(Exception):  # one that failed to initialise may refuse; it is freed all the same
             fmu.terminate()
-        finally:
-            fmu.freeInstance()
+        fmu.freeInstance()
 
     def close(self) -> None:
         try:
