@@ -77,24 +77,30 @@ def overheads(repeats: int, duration: float) -> list[dict[str, float]]:
 
 
 def auth_cost(repeats: int, duration: float) -> list[dict]:
-    """Per scheme: the distributed macro step of an authenticated run (a key, the default) and of
-    an open one (``COSIM_INSECURE=1``), interleaved, paper scenario at h = 1e-4 s, recording on."""
+    """Per scheme: the distributed macro step of an authenticated run as `cosim launch` makes it
+    (a key of its own, the door, no seal: cosim.transport.sealing), of the same with the seal on
+    every message (``COSIM_SEAL=1``, what processes started by hand or in containers do), and of an
+    open one (``COSIM_INSECURE=1``), interleaved, paper scenario at h = 1e-4 s, recording on."""
     rows = []
-    saved = {k: os.environ.pop(k) for k in ("COSIM_KEY_FILE", "COSIM_INSECURE") if k in os.environ}
+    saved = {k: os.environ.pop(k) for k in ("COSIM_KEY_FILE", "COSIM_INSECURE", "COSIM_SEAL") if k in os.environ}
+    settings = {"open": {"COSIM_INSECURE": "1"}, "authenticated": {}, "sealed": {"COSIM_SEAL": "1"}}
     try:
         for scheme in ("jacobi", "iterative"):
-            times: dict[str, list[float]] = {"open": [], "authenticated": []}
+            times: dict[str, list[float]] = {k: [] for k in settings}
             for _ in range(repeats):
-                os.environ["COSIM_INSECURE"] = "1"
-                times["open"].append(distributed(scheme, 1e-4, duration, scenario=PAPER)["per_step_us"])
-                del os.environ["COSIM_INSECURE"]
-                times["authenticated"].append(distributed(scheme, 1e-4, duration, scenario=PAPER)["per_step_us"])
+                for kind, env in settings.items():
+                    os.environ.update(env)
+                    times[kind].append(distributed(scheme, 1e-4, duration, scenario=PAPER)["per_step_us"])
+                    for k in env:
+                        del os.environ[k]
                 print(f"auth {scheme}: {times}", file=sys.stderr, flush=True)
             med = {k: statistics.median(v) for k, v in times.items()}
             rows.append({"scheme": scheme, "runs_us": times, "median_us": med,
-                         "cost_pct": 100 * (med["authenticated"] / med["open"] - 1)})
+                         "cost_pct": 100 * (med["authenticated"] / med["open"] - 1),
+                         "sealed_cost_pct": 100 * (med["sealed"] / med["open"] - 1)})
     finally:
-        os.environ.pop("COSIM_INSECURE", None)
+        for k in ("COSIM_INSECURE", "COSIM_SEAL"):
+            os.environ.pop(k, None)
         os.environ.update(saved)
     return rows
 
@@ -275,10 +281,14 @@ def table(res: dict) -> str:
                      f"{r['floor_us']:.0f} | {r['ratio']:.2f} | {r['critical_models_us']:.0f} | "
                      f"{r['ratio_without_models']:.2f} |")
     if res.get("auth"):
-        lines += ["", "Authentication (every message sealed and opened, `docs/protocol.md` \"Trust\"), per macro step "
-                      "against an open run (`COSIM_INSECURE=1`), interleaved, paper scenario at 1e-4 s for 2 s: "
-                      + "; ".join(f"{a['scheme']} {a['median_us']['authenticated']:.0f} against "
-                                  f"{a['median_us']['open']:.0f} us ({a['cost_pct']:+.1f} %)" for a in res["auth"])]
+        lines += ["", "Authentication (`docs/protocol.md` \"Trust\"), per macro step against an open run "
+                      "(`COSIM_INSECURE=1`), interleaved, paper scenario at 1e-4 s for 2 s: as `cosim launch` runs "
+                      "(its own key, the door, no per-message seal) and with the seal on every message "
+                      "(`COSIM_SEAL=1`, as processes started by hand and containers run): "
+                      + "; ".join(f"{a['scheme']} {a['median_us']['authenticated']:.0f} ({a['cost_pct']:+.1f} %) and "
+                                  + (f"{a['median_us']['sealed']:.0f} ({a['sealed_cost_pct']:+.1f} %) "
+                                     if "sealed" in a["median_us"] else "")
+                                  + f"against {a['median_us']['open']:.0f} us" for a in res["auth"])]
     if res.get("peers"):
         lines += ["", "Other co-simulation middleware, the same exchange (two participants, one exchange per step, "
                       "loopback): " + "; ".join(f"{p['pattern']} {p['median_us']:.0f} us/step" for p in res["peers"])]

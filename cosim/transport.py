@@ -262,6 +262,34 @@ class Receiver:
                 time.sleep(5e-5 if now < slow_after else 1e-3)
 
 
+def _on(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes")
+
+
+def door() -> bool:
+    """Whether this process's sessions link only with holders of the run key (``COSIM_ZENOH_AUTH``)."""
+    return _on("COSIM_ZENOH_AUTH")
+
+
+def sealing(key: bytes | None) -> bool:
+    """Whether every message is sealed and every seal required: with a key, unless ``COSIM_SEAL=0``,
+    which is only taken behind the door (``COSIM_ZENOH_AUTH=1``): without both, anyone could speak.
+    `cosim launch` turns the seal off for the children of a run whose key it made itself: that key
+    exists only in them, the door admits no one else, and their links are loopback TCP, which no
+    process without root can alter; the seal would guard against no one (docs/protocol.md "Trust")."""
+    if key is None:
+        return False
+    value = os.environ.get("COSIM_SEAL", "").strip().lower()
+    if value not in ("", "0", "1", "false", "true", "no", "yes"):
+        raise ConfigError(f"COSIM_SEAL = {value!r}: expected 1 or 0 (true/false, yes/no)")
+    if value in ("0", "false", "no"):
+        if not door():
+            raise ConfigError("COSIM_SEAL = 0 without COSIM_ZENOH_AUTH = 1: expected the door as well (without both, "
+                              "any process that reaches the run could speak in it)")
+        return False
+    return True
+
+
 def open_session(conf: zenoh.Config, key: bytes | None) -> zenoh.Session:
     """A session; with a run key, one that links only with sessions holding the same key (Zenoh's
     user/password authentication, credentials derived from the key). Zenoh reads the password
@@ -269,7 +297,7 @@ def open_session(conf: zenoh.Config, key: bytes | None) -> zenoh.Session:
     # Off unless asked for (cosim launch and the compose file ask): peers that meet by Zenoh's
     # gossip failed to link in 2 of 12 hand-started runs with it on, 0 of 12 without (here);
     # explicitly wired processes and clients of a keyed router link every time
-    if key is None or os.environ.get("COSIM_ZENOH_AUTH", "").strip().lower() not in ("1", "true", "yes"):
+    if key is None or not door():
         return zenoh.open(conf)
     user, password = auth.zenoh_credentials(key)
     with tempfile.TemporaryDirectory(prefix="cosim-auth-") as private:  # mode 0700
@@ -290,7 +318,8 @@ class Bus:
     def __init__(self, run: str, conf: zenoh.Config, key: bytes | None) -> None:
         self.run = check_run_id(run)
         self.secret = key
-        self._sealer = auth.Sealer(key) if key is not None else None
+        self.sealed = sealing(key)
+        self._sealer = auth.Sealer(key) if key is not None and self.sealed else None
         self._opener = auth.Opener(key, self._sealer) if key is not None and self._sealer is not None else None
         self.refused: dict[str, int] = {}  # "<kind> from <name>: <why>" -> count
         self._refused_lock = threading.Lock()

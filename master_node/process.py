@@ -345,7 +345,7 @@ def _main(argv: list[str] | None) -> int:
     refused = {"master": dict(bus.refused)} | {n: b["refused"] for n, b in stats.items() if b and b.get("refused")}
     summary.update(rows=timeseries.count(out / timeseries.FILENAME), run=args.run, status=status, reason=reason,
                    total_wall_s=round(wall, 3), rejected=inbox.rejected, authenticated=bus.secret is not None,
-                   key_id=auth.fingerprint(bus.secret) if bus.secret is not None else None,
+                   sealed=bus.sealed, key_id=auth.fingerprint(bus.secret) if bus.secret is not None else None,
                    refused=refused, attacked=bool(bus.refused) or len(refused) > 1,
                    master_cpu_s=round(time.process_time(), 3), incomplete=incomplete,
                    participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}

@@ -88,6 +88,8 @@ CASES: dict[str, Case] = {
     "launch-lease-soon": Case(launch(), ("COSIM_LEASE_S = 'soon'",), {"COSIM_LEASE_S": "soon"}),
     "launch-connect-garbage": Case(launch(), ("COSIM_CONNECT = 'nowhere'",), {"COSIM_CONNECT": "nowhere"}),
     "launch-lowlatency-maybe": Case(launch(), ("COSIM_LOWLATENCY = 'maybe'",), {"COSIM_LOWLATENCY": "maybe"}),
+    "seal-off-without-door": Case(["robot", "--run", "r"], ("COSIM_SEAL = 0 without COSIM_ZENOH_AUTH = 1",),
+                                  {"COSIM_SEAL": "0", "COSIM_ZENOH_AUTH": "0"}),
     "launch-spin-fast": Case(launch(), ("COSIM_SPIN_S = 'fast'",), {"COSIM_SPIN_S": "fast"}),
     "launch-tls-ca-missing": Case(launch(), ("COSIM_TLS_CA", "no such file"), {"COSIM_TLS_CA": "/nonexistent.pem"}),
     "master-lease-soon": Case(["master", SHORT, "--out", "OUT", "--listen", "LISTEN"], ("COSIM_LEASE_S = 'soon'",),

@@ -181,6 +181,8 @@ def test_launch_hands_its_children_a_fresh_key_through_a_pipe(tmp_path: Path) ->
             launch.stderr.close()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["authenticated"] and summary["key_id"]
+    # a key only its children hold, behind the door, on loopback: no seal per message (cosim.transport.sealing)
+    assert summary["sealed"] is False
 
 
 def test_with_tls_no_node_opens_a_plain_listener(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
