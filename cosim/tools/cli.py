@@ -392,7 +392,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     # the run's key: the user's (COSIM_KEY_FILE, to let other processes join), else a new one
     # per run, handed to each child through a pipe of its own (never argv, env or a file)
     insecure = os.environ.get("COSIM_INSECURE", "").strip().lower() in ("1", "true", "yes")
-    key = auth.load() if os.environ.get("COSIM_KEY_FILE", "").strip() else None if insecure else auth.new_key()
+    user_key = bool(os.environ.get("COSIM_KEY_FILE", "").strip())
+    key = auth.load() if user_key else None if insecure else auth.new_key()
     run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = Path(args.out)
@@ -414,8 +415,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     env.update(PYTHONUNBUFFERED="1")
     env.setdefault("COSIM_LOWLATENCY", "1")
     env.setdefault("COSIM_ZENOH_AUTH", "1")  # the door too: launch wires its processes explicitly
-    own_key = key is not None and not os.environ.get("COSIM_KEY_FILE", "").strip()
-    if own_key and env["COSIM_ZENOH_AUTH"].strip().lower() in ("1", "true", "yes"):
+    if key is not None and not user_key and env["COSIM_ZENOH_AUTH"].strip().lower() in ("1", "true", "yes"):
         # a key only these children hold, a door that admits no one else, loopback links: a seal on
         # every message would guard against no one and cost 9-26 % of a step (cosim.transport.sealing)
         env.setdefault("COSIM_SEAL", "0")
