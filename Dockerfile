@@ -24,6 +24,7 @@ RUN pip install --only-binary=:all: $(python -c 'import tomllib; print(*tomllib.
 COPY cosim cosim
 COPY robot_node robot_node
 COPY workpiece_node workpiece_node
+COPY fixture_node fixture_node
 COPY master_node master_node
 COPY schemas schemas
 # then out of the runtime venv: pip and setuptools (nothing installs at run time; extend the builder

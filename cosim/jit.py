@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numba
 
-_PACKAGES = ("cosim", "robot_node", "workpiece_node", "master_node")
+_PACKAGES = ("cosim", "robot_node", "workpiece_node", "fixture_node", "master_node")
 
 
 def source_hash() -> str:

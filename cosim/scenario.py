@@ -60,18 +60,20 @@ def _f(lo: float, hi: float, unit: str, default: Any = _REQUIRED, doc: str = "",
     return Field(kind, lo, hi, default, doc=doc, unit=unit, lo_open=lo_open, hi_open=hi_open)
 
 
-def _v3(lo: float, hi: float, unit: str, doc: str = "", lo_open: bool = True, hi_open: bool = False) -> Field:
-    return _f(lo, hi, unit, doc=doc, lo_open=lo_open, hi_open=hi_open, kind="vec3")
+def _v3(lo: float, hi: float, unit: str, doc: str = "", lo_open: bool = True, hi_open: bool = False,
+        default: Any = _REQUIRED) -> Field:
+    return _f(lo, hi, unit, default, doc=doc, lo_open=lo_open, hi_open=hi_open, kind="vec3")
 
 
 def _int(lo: int, hi: int, default: Any = _REQUIRED, doc: str = "") -> Field:
     return Field("int", lo, hi, default, doc=doc)
 
 
-def _ratio(doc: str = "") -> Field:
-    return _v3(0, 1, "", doc, lo_open=False, hi_open=True)  # damping ratio: underdamped, [0, 1)
+def _ratio(doc: str = "", default: Any = _REQUIRED) -> Field:
+    return _v3(0, 1, "", doc, lo_open=False, hi_open=True, default=default)  # damping ratio: underdamped, [0, 1)
 
 
+MOUNTS = ("ground", "fixture")
 SCHEMES = ("jacobi", "gauss-seidel", "iterative", "parallel-iterative")
 ACCELERATIONS = ("none", "constant", "aitken", "iqn-ils")
 STIFFNESS = (0, 1e8, "N/mm")  # a compliant fixture to a carbide shank and beyond
@@ -119,6 +121,16 @@ SPEC: dict[str, dict[str, Field]] = {
         "length_mm": _f(0, 1e4, "mm", doc="extent along the feed (x)"),
         "width_mm": _f(0, 1e4, "mm", doc="extent along y, from the face the tool engages"),
         "material": Field("str", default="", doc="label only"),
+        "mount": Field("str", default="ground", choices=MOUNTS,
+                       doc="what the workpiece's spring and damper hold it to: the fixed ground, or the [fixture] "
+                       "mass (a participant of its own)"),
+    },
+    "fixture": {  # optional: read only when workpiece.mount = "fixture"
+        "mass_kg": _f(0, 1e5, "kg", 100.0, doc="fixture and table mass under the workpiece's mount"),
+        "stiffness_N_mm": _v3(*STIFFNESS, default=[30000.0, 30000.0, 150000.0],
+                              doc="stiffness of the fixture to the ground, x/y/z"),
+        "damping_ratio": _ratio("modal damping ratio of the fixture on its stiffness, per axis",
+                                default=[0.05, 0.05, 0.05]),
     },
     "cutting": {
         "spindle_speed_rpm": _f(1, 200_000, "rpm", lo_open=False),
@@ -291,6 +303,8 @@ def validate(raw: dict[str, Any], source: str = "<memory>") -> dict[str, dict[st
     out: dict[str, dict[str, Any]] = {}
     for section, fields in SPEC.items():
         given = raw.get(section)
+        if given is None and all(spec.default is not _REQUIRED for spec in fields.values()):
+            given = {}  # a section whose every key has a default may be left out
         if given is None:
             raise ScenarioError(f"[{section}]: missing section")
         if not isinstance(given, dict):
@@ -304,7 +318,7 @@ def validate(raw: dict[str, Any], source: str = "<memory>") -> dict[str, dict[st
             if key not in given:
                 if spec.default is _REQUIRED:
                     raise ScenarioError(f"{full}: missing key ({spec.kind}{', ' + spec.doc if spec.doc else ''})")
-                sec[key] = spec.default
+                sec[key] = list(spec.default) if isinstance(spec.default, list) else spec.default  # not shared
                 continue
             sec[key] = _check_field(full, spec, given[key])
         out[section] = sec

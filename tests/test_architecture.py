@@ -7,13 +7,14 @@ Layers, bottom up (a layer may import the ones it points to, never one above or 
 - ``contract``: ``schemas`` (the wire messages);
 - ``kit``: ``cosim.jit``, ``cosim.newmark``, ``cosim.poly``, the pure numerics a model kernel shares
   with the framework (cached njit, the Newmark step, the input polynomial);
-- ``model``: ``robot_node/model.py``, ``workpiece_node/{model,cutting,forces,analytic}.py``: the kit,
+- ``model``: ``robot_node/model.py``, ``workpiece_node/{model,cutting,forces,analytic}.py``,
+  ``fixture_node/model.py``: the kit,
   their own package, numpy/numba/scipy and a few I/O-free standard modules; never another model;
 - ``core``: the rest of ``cosim/`` (participant interface, scenario, algorithms, codec, transport,
   node, observers ...): knows no particular model and no tool;
 - ``master``: ``master_node/``: the core (the participants it drives are named in
   ``harness.PARTICIPANTS`` and imported by that name, so no static import reaches a model);
-- ``node``: the rest of ``robot_node/``, ``workpiece_node/`` (a model behind the participant
+- ``node``: the rest of ``robot_node/``, ``workpiece_node/``, ``fixture_node/`` (a model behind the participant
   interface, its process entry): the core and its own package;
 - ``tools``: ``cosim/tools/``: anything.
 
@@ -33,10 +34,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("cosim", "master_node", "robot_node", "workpiece_node", "schemas")
+PACKAGES = ("cosim", "master_node", "robot_node", "workpiece_node", "fixture_node", "schemas")
 KIT = {"cosim.jit", "cosim.newmark", "cosim.poly"}
 MODELS = {"robot_node.model", "workpiece_node.model", "workpiece_node.cutting", "workpiece_node.forces",
-          "workpiece_node.analytic"}
+          "workpiece_node.analytic", "fixture_node.model"}
 ENTRY_SHIM = ("cosim.cli", "cosim.tools.cli")
 # What else a model may import: numerics and I/O-free standard modules (no os, sys, pathlib, io,
 # logging, socket, zenoh ...).
@@ -175,6 +176,8 @@ MODULES = frozenset({"cosim.tools.liveview", "cosim.scenario", "robot_node.model
      "master_node.process (line 1) imports cosim.tools.liveview: master may not import tools"),
     ("workpiece_node.model", "from robot_node.model import eval_poly\n",
      "workpiece_node.model (line 1) imports robot_node.model: model may not import model"),
+    ("fixture_node.model", "from workpiece_node.model import coupling_force\n",
+     "fixture_node.model (line 1) imports workpiece_node.model: model may not import model"),
     ("workpiece_node.cutting", "from .participant import WorkpieceParticipant\n",
      "workpiece_node.cutting (line 1) imports workpiece_node.participant: model may not import node"),
     ("robot_node.model", "import os\n",

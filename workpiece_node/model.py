@@ -9,6 +9,16 @@ Per axis (SI):
 ``Fc`` is the force the material applies to the tool (``workpiece_node.cutting``), evaluated on the
 tool axis position relative to the workpiece ``x_t - x_w`` (x, y). Inputs: the robot's ``x_r, v_r``.
 
+Mounted on a compliant fixture (``workpiece.mount = "fixture"``) the workpiece's spring and damper
+hang on the fixture's ``x_f, v_f`` (two more inputs) instead of the ground, and the force they apply
+on the fixture is a second output:
+
+    m_w a_w = k_w (x_f - x_w) + d_w (v_f - v_w) - Fc
+    F_m     = k_w (x_w - x_f) + d_w (v_w - v_f)             returned to the fixture
+
+With the fixture at rest at 0 these are the ground mount's equations to the bit (IEEE: 0 - x = -x,
+k (-x) = -(k x)); the ground path keeps its own expressions all the same.
+
 Time stepping: Newmark average acceleration for the linear part with ``Fc`` at both ends of the
 step; ``Fc`` at the end of the step is evaluated once, at the second-order Taylor prediction of the
 relative position (``x + dt v + dt^2/2 a``), which depends only on the state at the start of the
@@ -70,8 +80,15 @@ def workpiece_accel(xw, vw, fc, m, k, d):
 
 
 @njit(cache=True, inline="always")
+def mounted_accel(xw, vw, xf, vf, fc, m, k, d):
+    """Workpiece on a moving base (the fixture): the robot's form, ``k (p - x) + d (p' - v)``."""
+    return (k * (xf - xw) + d * (vf - vw) - fc) / m
+
+
+@njit(cache=True, inline="always")
 def coupling_force(xt, vt, xr, vr, k, d):
-    """Force the tool applies on the robot."""
+    """Force a spring and damper from a mass at ``xt, vt`` to its base at ``xr, vr`` apply on the
+    base: the tool's on the robot, the mounted workpiece's on the fixture."""
     return k * (xt - xr) + d * (vt - vr)
 
 
@@ -83,12 +100,17 @@ def taylor(x, v, a, dt):
 
 @njit(cache=True)
 def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs, lags, tipx, tipy, offs, u_poly,
-                      force_out, fc_buf, work, misses):
+                      force_out, fc_buf, work, misses, mounted, mount_out):
     """Advance ``state`` (5x3, rows S_*) by n micro steps from sample ``step``; the robot's
     position and velocity over the macro step are ``u_poly`` (ncoef x 6: x_r then v_r, in
     s = (t - t0)/(n dt)). Writes the coupling force at the end of the step to ``force_out``, the
     last cutting force to ``fc_buf`` and the work of the coupling force along the robot's velocity
-    as received (trapezoidal) to ``work[0]``; ``misses[0]`` accumulates chip-search misses."""
+    as received (trapezoidal) to ``work[0]``; ``misses[0]`` accumulates chip-search misses.
+
+    ``mounted``: the workpiece hangs on the fixture, whose position and velocity are columns 6..11
+    of ``u_poly`` (ncoef x 12); the force on the fixture at the end of the step goes to
+    ``mount_out`` and its work along the fixture's velocity as received is added to ``work[0]``
+    (the work at both interfaces, as this side saw it). Not mounted: ``mount_out`` is untouched."""
     w = 0.0
     for i in range(n):
         s0 = i / n
@@ -99,7 +121,11 @@ def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs
             xr0 = eval_poly(u_poly, s0, ax)
             vr0 = eval_poly(u_poly, s0, 3 + ax)
             at0 = tool_accel(state[S_XT, ax], state[S_VT, ax], xr0, vr0, state[S_FC, ax], mt[ax], kc[ax], dc[ax])
-            aw0 = workpiece_accel(state[S_XW, ax], state[S_VW, ax], state[S_FC, ax], mw[ax], kw[ax], dw[ax])
+            if mounted:
+                aw0 = mounted_accel(state[S_XW, ax], state[S_VW, ax], eval_poly(u_poly, s0, 6 + ax),
+                                    eval_poly(u_poly, s0, 9 + ax), state[S_FC, ax], mw[ax], kw[ax], dw[ax])
+            else:
+                aw0 = workpiece_accel(state[S_XW, ax], state[S_VW, ax], state[S_FC, ax], mw[ax], kw[ax], dw[ax])
             rel = taylor(state[S_XT, ax], state[S_VT, ax], at0, dt) - taylor(state[S_XW, ax], state[S_VW, ax], aw0, dt)
             if ax == 0:
                 cx = rel
@@ -121,10 +147,27 @@ def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs
             at1 = (kc[ax] * (xr1 - xp) + dc[ax] * (vr1 - vp) + fc1) / effective_mass(mt[ax], dc[ax], kc[ax], dt)
             state[S_XT, ax], state[S_VT, ax] = correct(xp, vp, at1, dt)
             xw, vw = state[S_XW, ax], state[S_VW, ax]
-            aw0 = workpiece_accel(xw, vw, fc0, mw[ax], kw[ax], dw[ax])
-            xp, vp = predict(xw, vw, aw0, dt)
-            aw1 = (-kw[ax] * xp - dw[ax] * vp - fc1) / effective_mass(mw[ax], dw[ax], kw[ax], dt)
-            state[S_XW, ax], state[S_VW, ax] = correct(xp, vp, aw1, dt)
+            if mounted:
+                # m_w a1 = k_w (x_f1 - x1) + d_w (v_f1 - v1) - Fc1 with x1, v1 written through a1:
+                # the base's end-of-step values on the right-hand side, the ground's effective mass
+                xf0 = eval_poly(u_poly, s0, 6 + ax)
+                vf0 = eval_poly(u_poly, s0, 9 + ax)
+                xf1 = eval_poly(u_poly, s1, 6 + ax)
+                vf1 = eval_poly(u_poly, s1, 9 + ax)
+                fm0 = coupling_force(xw, vw, xf0, vf0, kw[ax], dw[ax])
+                aw0 = mounted_accel(xw, vw, xf0, vf0, fc0, mw[ax], kw[ax], dw[ax])
+                xp, vp = predict(xw, vw, aw0, dt)
+                aw1 = (kw[ax] * (xf1 - xp) + dw[ax] * (vf1 - vp) - fc1) / effective_mass(mw[ax], dw[ax], kw[ax], dt)
+                state[S_XW, ax], state[S_VW, ax] = correct(xp, vp, aw1, dt)
+                fm1 = coupling_force(state[S_XW, ax], state[S_VW, ax], xf1, vf1, kw[ax], dw[ax])
+                w += 0.5 * dt * (fm0 * vf0 + fm1 * vf1)
+                if i == n - 1:
+                    mount_out[ax] = fm1
+            else:
+                aw0 = workpiece_accel(xw, vw, fc0, mw[ax], kw[ax], dw[ax])
+                xp, vp = predict(xw, vw, aw0, dt)
+                aw1 = (-kw[ax] * xp - dw[ax] * vp - fc1) / effective_mass(mw[ax], dw[ax], kw[ax], dt)
+                state[S_XW, ax], state[S_VW, ax] = correct(xp, vp, aw1, dt)
             state[S_FC, ax] = fc1
             f1 = coupling_force(state[S_XT, ax], state[S_VT, ax], xr1, vr1, kc[ax], dc[ax])
             w += 0.5 * dt * (f0 * vr0 + f1 * vr1)
@@ -142,4 +185,4 @@ def initial_state(robot_position: np.ndarray) -> np.ndarray:
 
 
 __all__ = ["WorkpieceParams", "workpiece_advance", "initial_state", "tool_accel", "workpiece_accel",
-           "coupling_force", "taylor"]
+           "mounted_accel", "coupling_force", "taylor"]

@@ -9,7 +9,20 @@ import numpy as np
 from cosim.participant import Participant, Port
 from cosim.scenario import Scenario
 from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, Cutter
-from workpiece_node.model import S_VT, S_XT, S_XW, WorkpieceParams, coupling_force, initial_state, workpiece_advance
+from workpiece_node.model import (
+    S_VT,
+    S_VW,
+    S_XT,
+    S_XW,
+    WorkpieceParams,
+    coupling_force,
+    initial_state,
+    workpiece_advance,
+)
+
+# With workpiece.mount = "fixture": the fixture's motion in, the force on it out (after the robot's).
+MOUNT_INPUTS = (Port("mount_position", "m", 3), Port("mount_velocity", "m/s", 3))
+MOUNT_OUTPUTS = (Port("mount_force", "N", 3),)
 
 
 class WorkpieceParticipant(Participant):
@@ -19,8 +32,13 @@ class WorkpieceParticipant(Participant):
     columns = ("q7_m", "q8_m", "q9_m", "tip_x_m", "tip_y_m", "tip_z_m", "fcut_x_N", "fcut_y_N", "fcut_z_N",
                "f_x_N", "f_y_N", "f_z_N", "spindle_angle_rad", "torque_N_m")
 
-    def __init__(self, params: WorkpieceParams, cutter: Cutter, micro_step: float, max_block: int) -> None:
+    def __init__(self, params: WorkpieceParams, cutter: Cutter, micro_step: float, max_block: int,
+                 mounted: bool = False) -> None:
         self.params = params
+        self.mounted = mounted
+        if mounted:  # the ports of this instance; the class's are the ground mount's
+            self.inputs = WorkpieceParticipant.inputs + MOUNT_INPUTS
+            self.outputs = WorkpieceParticipant.outputs + MOUNT_OUTPUTS
         self.cutter = cutter
         self.micro_step = micro_step
         self.max_block = max_block
@@ -28,32 +46,40 @@ class WorkpieceParticipant(Participant):
         self.step_index = 0
         self.fc = np.zeros(FORCE_SIZE)
         self.force = np.zeros(3)
-        self.last_input = np.zeros(6)  # x_r, v_r at the end of the last step
+        self.mount_force = np.zeros(3)  # on the fixture (mounted only)
+        self.last_input = np.zeros(12 if mounted else 6)  # the inputs at the end of the last step
         self._work = np.zeros(1)
         self._misses = np.zeros(1)  # chip-search misses over the accepted steps (restored with the state)
         self._coeffs: np.ndarray | None = None
         self._args: tuple = ()
-        self._saved: tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray, float] | None = None
+        self._saved: tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> WorkpieceParticipant:
         dt = sc.micro_step
         return cls(WorkpieceParams.from_scenario(sc), Cutter.from_scenario(sc, dt, sc.micro_per_macro), dt,
-                   sc.micro_per_macro)
+                   sc.micro_per_macro, sc["workpiece"]["mount"] == "fixture")
 
     def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
         """The tool tip starts on the robot's spindle point (``u0``: x_r, v_r at t = 0), at rest
-        relative to it; the spindle has been turning there before t = 0."""
+        relative to it; the spindle has been turning there before t = 0. Mounted, the workpiece
+        starts at rest at 0 on the fixture's ``x_f, v_f`` (``u0[6:12]``)."""
         if u0 is None:
             raise ValueError("workpiece: needs the robot's initial position and velocity")
         self.state = initial_state(u0[:3])
-        self.state[S_VT] = u0[3:]
+        self.state[S_VT] = u0[3:6]
         self.last_input[:] = u0
         self.cutter.prefill(0, self.state[S_XT, 0] - self.state[S_XW, 0], self.state[S_XT, 1] - self.state[S_XW, 1])
         p = self.params
-        self.force = coupling_force(self.state[S_XT], self.state[S_VT], u0[:3], u0[3:], p.tool_stiffness,
+        self.force = coupling_force(self.state[S_XT], self.state[S_VT], u0[:3], u0[3:6], p.tool_stiffness,
                                     p.tool_damping)
-        return self.force.copy()
+        if self.mounted:
+            self.mount_force = coupling_force(self.state[S_XW], self.state[S_VW], u0[6:9], u0[9:12], p.stiffness,
+                                              p.damping)
+        return self._outputs()
+
+    def _outputs(self) -> np.ndarray:
+        return np.concatenate((self.force, self.mount_force)) if self.mounted else self.force.copy()
 
     def save(self) -> None:
         # The tip-trajectory rings need no copy: a repeated step rewrites exactly the samples the
@@ -62,15 +88,16 @@ class WorkpieceParticipant(Participant):
             self.last_input[:] = self._coeffs.sum(axis=0)
             self._coeffs = None
         self._saved = (self.state.copy(), self.step_index, self.fc.copy(), self.force.copy(),
-                       self.last_input.copy(), float(self._misses[0]))
+                       self.mount_force.copy(), self.last_input.copy(), float(self._misses[0]))
 
     def restore(self) -> None:
         assert self._saved is not None, "restore before save"
-        state, self.step_index, fc, force, last, self._misses[0] = self._saved
+        state, self.step_index, fc, force, mount, last, self._misses[0] = self._saved
         self._coeffs = None
         self.state[:] = state
         self.fc[:] = fc
         self.force[:] = force
+        self.mount_force[:] = mount
         self.last_input[:] = last
 
     def begin_step(self, step: int, n_micro: int, coeffs: np.ndarray) -> None:
@@ -83,13 +110,16 @@ class WorkpieceParticipant(Participant):
             c = self.cutter
             self._args = (*self.params.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs)
         coeffs = np.ascontiguousarray(coeffs, dtype=np.float64)
+        if self.mounted and coeffs.shape[1] != len(self.last_input):  # the kernel reads columns 6..11 unchecked
+            raise RuntimeError(f"workpiece: mounted on the fixture, expected {len(self.last_input)} input "
+                               f"components (robot, then fixture), got {coeffs.shape[1]}")
         workpiece_advance(self.state, step, n_micro, self.micro_step, *self._args, coeffs, self.force, self.fc,
-                          self._work, self._misses)
+                          self._work, self._misses, self.mounted, self.mount_force)
         self._coeffs = coeffs  # the input at s = 1 (their sum) is needed only by observe
         self.step_index = step + n_micro
 
     def end_step(self) -> np.ndarray:
-        return self.force.copy()
+        return self._outputs()
 
     def counters(self) -> dict[str, int]:
         return {"chip_search_misses": int(self._misses[0])}

@@ -96,7 +96,9 @@ def _aligned(*runs: Run) -> list[np.ndarray]:
 def _check_scenarios(a: Run, b: Run) -> None:
     # a converged reference stands for every micro step (it is their limit)
     converged = CONVERGED in (a.summary.get("kind"), b.summary.get("kind"))
-    for section in PHYSICS_SECTIONS + ("scenario",):
+    # the fixture's values are physics only under a workpiece mounted on it
+    mounted = "fixture" in (a.scenario.get("workpiece", {}).get("mount"), b.scenario.get("workpiece", {}).get("mount"))
+    for section in PHYSICS_SECTIONS + (("fixture",) if mounted else ()) + ("scenario",):
         sa, sb = dict(a.scenario.get(section, {})), dict(b.scenario.get(section, {}))
         # a key added since one of the runs was made has its default there
         for key, spec in SPEC.get(section, {}).items():

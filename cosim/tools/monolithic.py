@@ -1,13 +1,16 @@
-"""The monolithic reference: robot, tool tip and workpiece in one integrator, no exchange.
+"""The monolithic reference: robot, tool tip and workpiece (and the fixture under it, with
+``workpiece.mount = "fixture"``) in one integrator, no exchange.
 
-A tool, not framework: the one module that composes both models (it imports ``robot_node`` and
-``workpiece_node``), because a reference must integrate both subsystems' equations together.
+A tool, not framework: the one module that composes the models (it imports ``robot_node``,
+``workpiece_node`` and ``fixture_node``), because a reference must integrate the subsystems'
+equations together.
 
 Per micro step it uses the subsystems' own code (accelerations, coupling force, Newmark helpers,
 cutting force and geometry) and solves the coupled robot/tool Newmark step exactly, a 2x2 linear
 system per axis: the discrete equations a co-simulation converges to when it iterates each macro
 step (h = micro step) to convergence. The workpiece mass is coupled only through the cutting force,
-which both harnesses evaluate the same way (see ``workpiece_node.model``).
+which both harnesses evaluate the same way (see ``workpiece_node.model``); on a fixture, workpiece
+and fixture are solved together the same way, a second 2x2 system per axis.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
 from cosim.scenario import Scenario
 from cosim.timeseries import NAMES, TimeSeriesWriter
+from fixture_node.model import FixtureParams, fixture_accel
+from fixture_node.model import initial_state as fixture_initial
 from robot_node.model import RobotParams, base_motion, robot_accel
 from robot_node.model import initial_state as robot_initial
 from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, P_SEARCH, Cutter, commit_tips, cutting_force
@@ -36,6 +41,7 @@ from workpiece_node.model import (
     S_XW,
     WorkpieceParams,
     coupling_force,
+    mounted_accel,
     taylor,
     tool_accel,
     workpiece_accel,
@@ -64,9 +70,11 @@ def record_row(out, row, t, rs, ws, p, fc, theta, kc, dc):
 
 @njit(cache=True, nogil=True)
 def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw, dw, cp, psi, lagcs, lags, tipx,
-                       tipy, offs, fc, misses, out):
+                       tipy, offs, fc, misses, out, mounted, fs, mf, kf, df):
     """Advance robot state ``rs`` (2x3) and workpiece state ``ws`` (5x3) n micro steps from sample
-    ``step``, writing one row per step to ``out``; ``misses[0]`` accumulates chip-search misses."""
+    ``step``, writing one row per step to ``out``; ``misses[0]`` accumulates chip-search misses.
+    ``mounted``: the workpiece hangs on the fixture, state ``fs`` (2x3: x, v), parameters
+    ``mf, kf, df``; else ``fs`` is untouched."""
     for i in range(n):
         t0 = (step + i) * dt
         p0, pd0, _ = base_motion(t0, traj)
@@ -76,7 +84,11 @@ def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw
         cy = 0.0
         for ax in range(2):
             at0 = tool_accel(ws[S_XT, ax], ws[S_VT, ax], rs[0, ax], rs[1, ax], ws[S_FC, ax], mt[ax], kc[ax], dc[ax])
-            aw0 = workpiece_accel(ws[S_XW, ax], ws[S_VW, ax], ws[S_FC, ax], mw[ax], kw[ax], dw[ax])
+            if mounted:
+                aw0 = mounted_accel(ws[S_XW, ax], ws[S_VW, ax], fs[0, ax], fs[1, ax], ws[S_FC, ax], mw[ax], kw[ax],
+                                    dw[ax])
+            else:
+                aw0 = workpiece_accel(ws[S_XW, ax], ws[S_VW, ax], ws[S_FC, ax], mw[ax], kw[ax], dw[ax])
             rel = taylor(ws[S_XT, ax], ws[S_VT, ax], at0, dt) - taylor(ws[S_XW, ax], ws[S_VW, ax], aw0, dt)
             if ax == 0:
                 cx = rel
@@ -110,10 +122,29 @@ def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw
             at1 = (link * r1 + a11 * r2) / det
             rs[0, ax], rs[1, ax] = correct(xrp, vrp, ar1, dt)
             ws[S_XT, ax], ws[S_VT, ax] = correct(xtp, vtp, at1, dt)
-            aw0 = workpiece_accel(xw, vw, fc0, mw[ax], kw[ax], dw[ax])
-            xwp, vwp = predict(xw, vw, aw0, dt)
-            aw1 = (-kw[ax] * xwp - dw[ax] * vwp - fc1) / effective_mass(mw[ax], dw[ax], kw[ax], dt)
-            ws[S_XW, ax], ws[S_VW, ax] = correct(xwp, vwp, aw1, dt)
+            if mounted:
+                # workpiece and fixture: the coupled step, as robot and tool tip above
+                xf, vf = fs[0, ax], fs[1, ax]
+                aw0 = mounted_accel(xw, vw, xf, vf, fc0, mw[ax], kw[ax], dw[ax])
+                af0 = fixture_accel(xf, vf, coupling_force(xw, vw, xf, vf, kw[ax], dw[ax]), mf[ax], kf[ax], df[ax])
+                xwp, vwp = predict(xw, vw, aw0, dt)
+                xfp, vfp = predict(xf, vf, af0, dt)
+                mount = coupling_force(xwp, vwp, xfp, vfp, kw[ax], dw[ax])
+                link = effective_mass(0.0, dw[ax], kw[ax], dt)
+                a11 = effective_mass(mw[ax], dw[ax], kw[ax], dt)
+                a22 = effective_mass(mf[ax], df[ax] + dw[ax], kf[ax] + kw[ax], dt)
+                r1 = -mount - fc1
+                r2 = mount - kf[ax] * xfp - df[ax] * vfp
+                det = a11 * a22 - link * link
+                aw1 = (a22 * r1 + link * r2) / det
+                af1 = (link * r1 + a11 * r2) / det
+                ws[S_XW, ax], ws[S_VW, ax] = correct(xwp, vwp, aw1, dt)
+                fs[0, ax], fs[1, ax] = correct(xfp, vfp, af1, dt)
+            else:
+                aw0 = workpiece_accel(xw, vw, fc0, mw[ax], kw[ax], dw[ax])
+                xwp, vwp = predict(xw, vw, aw0, dt)
+                aw1 = (-kw[ax] * xwp - dw[ax] * vwp - fc1) / effective_mass(mw[ax], dw[ax], kw[ax], dt)
+                ws[S_XW, ax], ws[S_VW, ax] = correct(xwp, vwp, aw1, dt)
             ws[S_FC, ax] = fc1
         commit_tips(ws[S_XT, 0] - ws[S_XW, 0], ws[S_XT, 1] - ws[S_XW, 1], step + i, tipx, tipy, offs)
         record_row(out, i, (step + i + 1) * dt, rs, ws, p1, fc, cp[P_OMEGA] * (step + i + 1) * dt, kc, dc)
@@ -152,6 +183,9 @@ class Monolithic:
         self.dt = sc.micro_step
         self.robot = RobotParams.from_scenario(sc)
         self.wp = WorkpieceParams.from_scenario(sc)
+        self.mounted = sc["workpiece"]["mount"] == "fixture"
+        self.fixture = FixtureParams.from_scenario(sc)
+        self.fs = fixture_initial()  # at rest at 0 (read only when mounted)
         self.cutter = Cutter.from_scenario(sc, self.dt)
         self.rs = robot_initial(self.robot)
         self.ws = workpiece_initial(self.rs[0])
@@ -167,9 +201,10 @@ class Monolithic:
         return out
 
     def advance(self, n: int, out: np.ndarray) -> None:
-        r, w, c = self.robot, self.wp, self.cutter
+        r, w, c, f = self.robot, self.wp, self.cutter, self.fixture
         monolithic_advance(self.rs, self.ws, self.step, n, self.dt, r.mass, r.stiffness, r.damping, r.trajectory,
-                           *w.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs, self.fc, self.misses, out)
+                           *w.args(), c.params, c.psi, c.lagcs, c.lags, c.tipx, c.tipy, c.offs, self.fc, self.misses, out,
+                           self.mounted, self.fs, f.mass, f.stiffness, f.damping)
         self.step += n
 
 
