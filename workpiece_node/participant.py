@@ -27,8 +27,8 @@ MOUNT_OUTPUTS = (Port("mount_force", "N", 3),)
 
 class WorkpieceParticipant(Participant):
     name = "workpiece"
-    inputs = (Port("position", "m", 3), Port("velocity", "m/s", 3))
-    outputs = (Port("force", "N", 3),)
+    inputs: tuple[Port, ...] = (Port("position", "m", 3), Port("velocity", "m/s", 3))
+    outputs: tuple[Port, ...] = (Port("force", "N", 3),)
     columns = ("q7_m", "q8_m", "q9_m", "tip_x_m", "tip_y_m", "tip_z_m", "fcut_x_N", "fcut_y_N", "fcut_z_N",
                "f_x_N", "f_y_N", "f_z_N", "spindle_angle_rad", "torque_N_m")
 
