@@ -80,19 +80,20 @@ def _fixture_run(dt: float, duration: float, samples: int) -> tuple[np.ndarray, 
 
 
 def test_fixture_step_response_is_the_damped_oscillator_at_second_order() -> None:
-    """Errors against the closed form over 50 ms (3.3 to 9.7 periods, each axis its own k and
+    """Errors against the closed form over 50 ms (4.4 to 9.7 periods, each axis its own k and
     zeta) fall by 4 when the micro step halves: Newmark average acceleration's order 2."""
     m, k, zeta = 100.0, np.array([30000.0, 60000.0, 150000.0]) * 1e3, np.array([0.05, 0.1, 0.02])
     duration, samples = 0.05, 50
     t = np.arange(1, samples + 1) * duration / samples
     exact = np.array([_step_response(ti, F_STEP, m, k, zeta) for ti in t])
     errors = []
-    for dt in (4e-5, 2e-5, 1e-5):
+    for dt in (4e-5, 2e-5, 1e-5, 5e-6):
         xs, _, _ = _fixture_run(dt, duration, samples)
         errors.append(np.abs(xs - exact).max(axis=0) / np.abs(F_STEP / k))
     errors_a = np.array(errors)
     assert np.all(errors_a[0] < 2e-2), errors_a  # the right response, not merely a convergent one
     ratios = errors_a[:-1] / errors_a[1:]
+    print("error ratios per halved step (x, y, z)", ratios)
     assert np.all((ratios > 3.95) & (ratios < 4.05)), ratios
 
 
@@ -251,6 +252,8 @@ def test_the_mean_response_is_that_of_the_springs_in_series() -> None:
     mean_fc = rows[window, 6:9].mean(axis=0)
     assert np.all(np.abs(mean_fc) > 5.0), mean_fc  # a cut with a mean force on every axis
     compliance = 1.0 / (K_W * 1e3) + 1.0 / (k_f * 1e3)
+    print("relative errors of the means: workpiece", rows[window, 0:3].mean(axis=0) / (-mean_fc * compliance) - 1,
+          "fixture", fixture[window].mean(axis=0) / (-mean_fc / (k_f * 1e3)) - 1)
     np.testing.assert_allclose(rows[window, 0:3].mean(axis=0), -mean_fc * compliance, rtol=1e-5)
     np.testing.assert_allclose(fixture[window].mean(axis=0), -mean_fc / (k_f * 1e3), rtol=1e-5)
     # the steady state is periodic: the last revolution's means are the window's
