@@ -15,12 +15,17 @@ participant needs no robot process for any of this.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cosim import scenario
+from cosim.cli import main
 from cosim.participant import port_size
 from cosim.tools import monolithic
 from fixture_node.model import FixtureParams
@@ -309,6 +314,7 @@ def test_the_monolithic_reference_on_a_fixture_is_the_converged_three_participan
     worst = np.zeros(4)  # robot, tool tip, workpiece, fixture [m]
     peak = np.zeros(4)
     fc_peak = 0.0
+    energy = 0.0  # the work each side saw at its interfaces: the workpiece's sums both
     for i in range(sc.n_steps):
         for p in (robot, wp, fx):
             p.save()
@@ -328,6 +334,7 @@ def test_the_monolithic_reference_on_a_fixture_is_the_converged_three_participan
             for p in (robot, wp, fx):
                 p.restore()
         y_r, y_f = y_r1, y_f1
+        energy += robot.interface_work() + fx.interface_work() - wp.interface_work()
         mono.advance(1, buf)
         ours = (robot.state[0], wp.state[S_XT], wp.state[S_XW], fx.state[0])
         theirs = (mono.rs[0], mono.ws[S_XT], mono.ws[S_XW], mono.fs[0])
@@ -335,6 +342,37 @@ def test_the_monolithic_reference_on_a_fixture_is_the_converged_three_participan
             worst[j] = max(worst[j], np.abs(ours[j] - theirs[j]).max())
             peak[j] = max(peak[j], np.abs(theirs[j] - (theirs[0] if j == 1 else 0.0)).max())
         fc_peak = max(fc_peak, float(np.abs(wp.fc[:3]).max()))
-    print("largest differences [m]", worst, "peaks", peak, "peak cutting force [N]", fc_peak)
+    print("largest differences [m]", worst, "peaks", peak, "peak cutting force [N]", fc_peak, "energy residual [J]",
+          energy)
     assert fc_peak > 20.0 and peak[3] > 1e-7  # a cut that moves the fixture
     assert worst.max() <= 1e-14, worst
+    assert abs(energy) <= 1e-12
+
+
+def test_the_fixture_process_entry() -> None:
+    proc = subprocess.run([sys.executable, "-m", "fixture_node", "--init-timeout", "nope"], capture_output=True,
+                          text=True, timeout=60, cwd=ROOT, check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("error:") and "--init-timeout" in proc.stderr
+
+
+def test_compare_weighs_the_fixture_only_under_a_mounted_workpiece(tmp_path: Path) -> None:
+    """Two runs on fixtures of different masses are different physics; two ground-mounted runs
+    whose unused [fixture] sections differ are not."""
+
+    def cli(*argv: str) -> tuple[int, str]:
+        err = io.StringIO()
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+            code = main(list(argv))
+        return code, err.getvalue()
+
+    def mono(name: str, path: Path, *sets: str) -> str:
+        out = tmp_path / name
+        args = [a for s in ("scenario.duration_s=0.01", *sets) for a in ("--set", s)]
+        assert cli("mono", str(path), "--out", str(out), "--quiet", "--no-record", *args)[0] == 0
+        return str(out)
+
+    fixture = ROOT / "scenarios" / "paper_fixture.toml"
+    code, err = cli("compare", mono("a", fixture), mono("b", fixture, "fixture.mass_kg=50.0"))
+    assert code == 2 and "fixture.mass_kg" in err and err.count("\n") == 1, err
+    assert cli("compare", mono("c", PAPER), mono("d", PAPER, "fixture.mass_kg=50.0"))[0] == 0

@@ -66,6 +66,9 @@ class WorkpieceParticipant(Participant):
         starts at rest at 0 on the fixture's ``x_f, v_f`` (``u0[6:12]``)."""
         if u0 is None:
             raise ValueError("workpiece: needs the robot's initial position and velocity")
+        if self.mounted and len(u0) != len(self.last_input):
+            raise ValueError(f"workpiece: mounted on the fixture, needs {len(self.last_input)} initial inputs (robot, "
+                             f"then fixture), got {len(u0)}")
         self.state = initial_state(u0[:3])
         self.state[S_VT] = u0[3:6]
         self.last_input[:] = u0
