@@ -80,24 +80,46 @@ def auth_cost(repeats: int, duration: float) -> list[dict]:
     """Per scheme: the distributed macro step of an authenticated run as `cosim launch` makes it
     (a key of its own, the door, no seal: cosim.transport.sealing), of the same with the seal on
     every message (``COSIM_SEAL=1``, what processes started by hand or in containers do), and of an
-    open one (``COSIM_INSECURE=1``), interleaved, paper scenario at h = 1e-4 s, recording on."""
+    open one (``COSIM_INSECURE=1``), paper scenario at h = 1e-4 s, recording on.
+
+    The three kinds run back to back in rounds, in an order shuffled for each round (a fixed order
+    lets the VM's drift within a round pose as a cost). A kind's cost is the median over rounds of
+    its ratio to the open run of the same round, with the 10th-90th percentile of a bootstrap of
+    that median as the interval the noise leaves."""
+    import random
+
+    rng = random.Random(11)
     rows = []
     saved = {k: os.environ.pop(k) for k in ("COSIM_KEY_FILE", "COSIM_INSECURE", "COSIM_SEAL") if k in os.environ}
     settings = {"open": {"COSIM_INSECURE": "1"}, "authenticated": {}, "sealed": {"COSIM_SEAL": "1"}}
     try:
         for scheme in ("jacobi", "iterative"):
             times: dict[str, list[float]] = {k: [] for k in settings}
+            cpu: dict[str, list[float]] = {k: [] for k in settings}
+            orders = []
             for _ in range(repeats):
-                for kind, env in settings.items():
+                order = list(settings)
+                rng.shuffle(order)
+                orders.append(order)
+                for kind in order:
+                    env = settings[kind]
                     os.environ.update(env)
-                    times[kind].append(distributed(scheme, 1e-4, duration, scenario=PAPER)["per_step_us"])
+                    d = distributed(scheme, 1e-4, duration, scenario=PAPER)
+                    times[kind].append(d["per_step_us"])
+                    cpu[kind].append(d["cpu_us_per_step"])
                     for k in env:
                         del os.environ[k]
                 print(f"auth {scheme}: {times}", file=sys.stderr, flush=True)
             med = {k: statistics.median(v) for k, v in times.items()}
-            rows.append({"scheme": scheme, "runs_us": times, "median_us": med,
-                         "cost_pct": 100 * (med["authenticated"] / med["open"] - 1),
-                         "sealed_cost_pct": 100 * (med["sealed"] / med["open"] - 1)})
+            row = {"scheme": scheme, "runs_us": times, "cpu_us": cpu, "orders": orders, "median_us": med,
+                   "median_cpu_us": {k: statistics.median(v) for k, v in cpu.items()}}
+            for series, tag in ((times, ""), (cpu, "cpu_")):
+                for kind, key in (("authenticated", "cost"), ("sealed", "sealed_cost")):
+                    ratios = [a / o for a, o in zip(series[kind], series["open"], strict=True)]
+                    boot = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(2000))
+                    row[f"{tag}{key}_pct"] = 100 * (statistics.median(ratios) - 1)
+                    row[f"{tag}{key}_interval_pct"] = [100 * (boot[200] - 1), 100 * (boot[1799] - 1)]
+            rows.append(row)
     finally:
         for k in ("COSIM_INSECURE", "COSIM_SEAL"):
             os.environ.pop(k, None)
@@ -254,6 +276,11 @@ def main() -> int:
     return 0
 
 
+def _pct(row: dict, key: str) -> str:
+    lo, hi = row.get(f"{key}_interval_pct", (float("nan"), float("nan")))
+    return f"{row[f'{key}_pct']:+.1f} %, {lo:+.1f} to {hi:+.1f}"
+
+
 def table(res: dict) -> str:
     m, rtt = res["mono"], res["zenoh_rtt"]
     repeats = len(res["overheads"][0]["runs"]["plain"])
@@ -285,10 +312,14 @@ def table(res: dict) -> str:
                       "(`COSIM_INSECURE=1`), interleaved, paper scenario at 1e-4 s for 2 s: as `cosim launch` runs "
                       "(its own key, the door, no per-message seal) and with the seal on every message "
                       "(`COSIM_SEAL=1`, as processes started by hand and containers run): "
-                      + "; ".join(f"{a['scheme']} {a['median_us']['authenticated']:.0f} ({a['cost_pct']:+.1f} %) and "
-                                  + (f"{a['median_us']['sealed']:.0f} ({a['sealed_cost_pct']:+.1f} %) "
-                                     if "sealed" in a["median_us"] else "")
-                                  + f"against {a['median_us']['open']:.0f} us" for a in res["auth"])]
+                      + f"{len(res['auth'][0]['runs_us']['open'])} rounds in shuffled order, median of the "
+                      "per-round ratios to the open run (10th-90th percentile of its bootstrap): "
+                      + "; ".join(f"{a['scheme']} {a['median_us']['authenticated']:.0f} us ({_pct(a, 'cost')}) and "
+                                  f"{a['median_us']['sealed']:.0f} us sealed ({_pct(a, 'sealed_cost')}) against "
+                                  f"{a['median_us']['open']:.0f} us open; CPU of all processes per step "
+                                  f"{a['median_cpu_us']['authenticated']:.0f} us ({_pct(a, 'cpu_cost')}) and "
+                                  f"{a['median_cpu_us']['sealed']:.0f} us sealed ({_pct(a, 'cpu_sealed_cost')}) against "
+                                  f"{a['median_cpu_us']['open']:.0f} us" for a in res["auth"] if "median_cpu_us" in a)]
     if res.get("peers"):
         lines += ["", "Other co-simulation middleware, the same exchange (two participants, one exchange per step, "
                       "loopback): " + "; ".join(f"{p['pattern']} {p['median_us']:.0f} us/step" for p in res["peers"])]

@@ -98,6 +98,10 @@ def distributed(scheme: str, h: float, duration: float, record: bool = True, vie
             "view": view, "macro_steps": steps, "stepping_s": s["wall_time_s"],
             "per_step_us": 1e6 * s["wall_time_s"] / steps, "models_us_per_step": 1e6 * compute / steps,
             "critical_models_us": 1e6 * critical / steps, "total_wall_s": s["total_wall_s"],
+            # CPU of every process of the run per step: what authentication would add work to,
+            # and far less disturbed than the wall clock by other load on the machine
+            "cpu_us_per_step": 1e6 * ((s.get("master_stepping_cpu_s") or 0.0) + sum(
+                (p.get("bye") or {}).get("stepping_cpu_s", 0.0) for p in s["participants"].values())) / steps,
             "mean_iterations": s["mean_iterations"]}
 
 

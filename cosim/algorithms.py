@@ -1,17 +1,21 @@
-"""Master algorithms: how two participants are stepped through a macro step and coupled.
+"""Master algorithms: how the participants are stepped through a macro step and coupled.
 
 Each algorithm drives participants only through :class:`cosim.participant.Participant`; it does
-not know whether they run in this process or behind Zenoh. The partition is the paper's: the
-robot's outputs are the workpiece's inputs and the other way round (checked port by port).
+not know whether they run in this process or behind Zenoh. Who feeds whom is a
+:class:`cosim.coupling.Wiring` (the paper's partition by default: the robot's outputs are the
+workpiece's inputs and the other way round); any number of participants, any connection graph.
 
-- ``Jacobi``: both step at once, each with the other's outputs extrapolated over the step.
-- ``GaussSeidel``: the first steps with extrapolated inputs, the second with the first's fresh
-  outputs interpolated linearly over the step.
-- ``Iterative``: Gauss-Seidel repeated from restored states until two successive iterations
-  agree within per-signal tolerances (the paper's scheme), with optional acceleration.
-- ``ParallelIterative``: Jacobi repeated from restored states (preCICE's parallel-implicit): both
-  step at once on predicted inputs; the fixed point is on the stacked coupling vector of both,
-  so an iteration costs one exchange, and IQN-ILS sees both signals.
+- ``Jacobi``: all step at once, each with its sources' outputs extrapolated over the step.
+- ``GaussSeidel``: one after the other in the declared order (``cosim.order``); an input from a
+  participant that already stepped is its fresh output interpolated linearly over the step, one
+  from a participant still to come is extrapolated.
+- ``Iterative``: Gauss-Seidel repeated from restored states until the predicted inputs (the
+  outputs of the participants that feed someone before them in the order, stacked: the paper's
+  case, the workpiece's force) and every other output agree between iterations within
+  per-signal tolerances (the paper's scheme), with optional acceleration on the predictions.
+- ``ParallelIterative``: Jacobi repeated from restored states (preCICE's parallel-implicit): all
+  step at once on predicted inputs; the fixed point is on the stacked outputs of every
+  participant that feeds another, so an iteration costs one exchange, and IQN-ILS sees them all.
 
 Every decision an algorithm takes depends only on the outputs it was given, in a fixed order of
 floating-point operations: two copies of it fed the same outputs take the same decisions. That is
@@ -23,13 +27,15 @@ from __future__ import annotations
 import math
 import warnings
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from cosim import acceleration
+from cosim.coupling import Wiring, WiringError
 from cosim.jit import njit
-from cosim.participant import Participant, Port, port_size
+from cosim.participant import Participant, port_size
 from cosim.scenario import Scenario
 
 
@@ -44,7 +50,7 @@ class ConvergenceWarning(UserWarning):
 @dataclass(frozen=True)
 class CouplingConfig:
     scheme: str
-    first: str
+    order: tuple[str, ...]  # who steps first, second ... (gauss-seidel, iterative)
     extrapolation: int
     acceleration: str
     relaxation: float
@@ -59,7 +65,7 @@ class CouplingConfig:
     def from_scenario(sc: Scenario) -> CouplingConfig:
         c = sc["cosim"]
         return CouplingConfig(
-            scheme=c["scheme"], first=c["first"], extrapolation=c["extrapolation"], acceleration=c["acceleration"],
+            scheme=c["scheme"], order=tuple(sc.order), extrapolation=c["extrapolation"], acceleration=c["acceleration"],
             relaxation=c["relaxation"], max_iterations=c["max_iterations"], strict=c["strict"],
             iqn_reuse=c["iqn_reuse"],
             abs_tol={"m": c["abs_tol_position_m"], "m/s": c["abs_tol_velocity_m_s"], "N": c["abs_tol_force_N"]},
@@ -70,7 +76,7 @@ class CouplingConfig:
 @dataclass
 class StepStats:
     iterations: int
-    residual: np.ndarray  # per output port of (first, second): max |change| / tolerance; <= 1 is converged
+    residual: np.ndarray  # per output port of each participant in the order: max |change| / tolerance; <= 1 is converged
     converged: bool
 
 
@@ -97,16 +103,11 @@ def interpolation_coeffs(y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
     return c
 
 
-def _check_ports(a: Participant, b: Participant) -> None:
-    def desc(ports: tuple[Port, ...]) -> str:
-        return ", ".join(f"{p.name}[{p.size}] {p.unit}" for p in ports)
-
-    for src, dst in ((a, b), (b, a)):
-        if src.outputs != dst.inputs:
-            raise CouplingError(f"{src.name} outputs ({desc(src.outputs)}) do not match {dst.name} inputs "
-                                f"({desc(dst.inputs)})")
-        if src.micro_step != dst.micro_step:
-            raise CouplingError(f"{src.name} micro step {src.micro_step} differs from {dst.name} {dst.micro_step}")
+def _check_steps(participants: Sequence[Participant]) -> None:
+    first = participants[0]
+    for p in participants[1:]:
+        if p.micro_step != first.micro_step:
+            raise CouplingError(f"{p.name} micro step {p.micro_step} differs from {first.name} {first.micro_step}")
 
 
 @njit(cache=True, error_model="numpy")  # x / 0 gives inf or NaN, as in numpy, not an exception
@@ -147,29 +148,51 @@ def worse(a: float, b: float) -> float:
 class Master:
     """Base: owns simulated time (``step``, in micro steps) and the output histories."""
 
-    def __init__(self, robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> None:
-        _check_ports(robot, workpiece)
+    def __init__(self, participants: Sequence[Participant], cfg: CouplingConfig, wiring: Wiring | None = None) -> None:
+        self.participants = tuple(participants)
+        _check_steps(self.participants)
+        try:
+            self.wiring = wiring if wiring is not None else Wiring(self.participants)
+        except WiringError as exc:
+            raise CouplingError(str(exc)) from None
         self.cfg = cfg
-        self.robot = robot
-        self.workpiece = workpiece
-        self.first, self.second = (robot, workpiece) if cfg.first == "robot" else (workpiece, robot)
+        by = {p.name: p for p in self.participants}
+        order = [n for n in cfg.order if n in by]
+        order += [p.name for p in self.participants if p.name not in order]
+        self.order = tuple(by[n] for n in order)  # who steps first, second ... (gauss-seidel, iterative)
+        self.micro_step = self.participants[0].micro_step
         self.step = 0
-        self.history: dict[str, deque[np.ndarray]] = {robot.name: deque(maxlen=3), workpiece.name: deque(maxlen=3)}
-        self.tolerance = {p.name: self._tol_vector(p) for p in (robot, workpiece)}
+        self.history: dict[str, deque[np.ndarray]] = {p.name: deque(maxlen=3) for p in self.participants}
+        self.tolerance = {p.name: self._tol_vector(p) for p in self.participants}
         self._port_starts = {p.name: np.cumsum([0] + [port.size for port in p.outputs[:-1]]).astype(np.int64)
-                             for p in (robot, workpiece)}
+                             for p in self.participants}
+        self.n_ports = sum(len(p.outputs) for p in self.order)
+        self.offsets = dict(zip([p.name for p in self.order],
+                                np.cumsum([0] + [len(p.outputs) for p in self.order[:-1]]).tolist(), strict=True))
         self.not_converged = 0
         # what a non-iterative step reports: one pass, nothing measured (read-only)
-        self._single = StepStats(1, np.zeros(len(robot.outputs) + len(workpiece.outputs)), True)
+        self._single = StepStats(1, np.zeros(self.n_ports), True)
 
     def _tol_vector(self, p: Participant) -> np.ndarray:
-        return np.concatenate([np.full(port.size, self.cfg.abs_tol[port.unit]) for port in p.outputs])
+        tol = self.wiring.tolerance
+        return np.concatenate([np.full(port.size, tol.get((p.name, port.name), self.cfg.abs_tol.get(port.unit, math.nan)))
+                               for port in p.outputs]) if p.outputs else np.zeros(0)
+
+    def _need_tolerances(self, names: Sequence[str]) -> None:
+        for name in names:
+            p = next(q for q in self.participants if q.name == name)
+            for port, lo in zip(p.outputs, self._port_starts[name], strict=True):
+                if math.isnan(self.tolerance[name][lo]):
+                    raise CouplingError(f"{name}.{port.name} [{port.unit}]: no convergence tolerance for this unit; "
+                                        f"give its connection an abs_tol")
 
     def initialize(self) -> None:
-        y_r = self.robot.initial_outputs(None)
-        y_w = self.workpiece.initial_outputs(y_r)
-        self.history[self.robot.name].appendleft(y_r)
-        self.history[self.workpiece.name].appendleft(y_w)
+        """Outputs at t = 0 in the declared order, each given its inputs if its sources have theirs."""
+        known: dict[str, np.ndarray] = {}
+        for p in self.participants:
+            known[p.name] = p.initial_outputs(self.wiring.initial(p.name, known))
+        for p in self.participants:
+            self.history[p.name].appendleft(known[p.name])
 
     def latest(self, p: Participant) -> np.ndarray:
         return self.history[p.name][0]
@@ -178,13 +201,12 @@ class Master:
         for name, y in outputs.items():
             if not math.isfinite(float(y.sum())):  # any NaN or inf makes the sum non-finite
                 raise CouplingError(f"diverged: {name} outputs are not finite at t = "
-                                    f"{(self.step + self.cfg.n_micro) * self.robot.micro_step:.6g} s")
+                                    f"{(self.step + self.cfg.n_micro) * self.micro_step:.6g} s")
             self.history[name].appendleft(y)
         self.step += self.cfg.n_micro
 
-    def _inputs_extrapolated(self, p: Participant) -> np.ndarray:
-        other = self.workpiece if p is self.robot else self.robot
-        return extrapolation_coeffs(self.history[other.name], self.cfg.extrapolation)
+    def _extrapolated(self, source: str) -> np.ndarray:
+        return extrapolation_coeffs(self.history[source], self.cfg.extrapolation)
 
     def _residual(self, out: np.ndarray, offset: int, p: Participant, y: np.ndarray, ref: np.ndarray) -> float:
         """Per output port of p, into ``out[offset:]``: max over components of |y - ref| / (abs_tol +
@@ -194,7 +216,7 @@ class Master:
 
     def _not_converged(self, k: int, residual: np.ndarray) -> None:
         self.not_converged += 1
-        msg = (f"macro step at t = {self.step * self.robot.micro_step:.6g} s not converged after {k} iterations "
+        msg = (f"macro step at t = {self.step * self.micro_step:.6g} s not converged after {k} iterations "
                f"(residual / tolerance = {residual.max():.3g})")
         if self.cfg.strict:
             raise CouplingError(msg)
@@ -204,62 +226,96 @@ class Master:
         raise NotImplementedError
 
 
+def _stack(parts: list[np.ndarray]) -> np.ndarray:
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
 class Jacobi(Master):
     def advance(self) -> StepStats:
         n = self.cfg.n_micro
-        c_r = self._inputs_extrapolated(self.robot)
-        c_w = self._inputs_extrapolated(self.workpiece)
-        self.robot.begin_step(self.step, n, c_r)
-        self.workpiece.begin_step(self.step, n, c_w)
-        y_r = self.robot.end_step()
-        y_w = self.workpiece.end_step()
-        self._accept({self.robot.name: y_r, self.workpiece.name: y_w})
+        made: dict[str, np.ndarray] = {}
+
+        def of(source: str) -> np.ndarray:
+            if source not in made:
+                made[source] = self._extrapolated(source)
+            return made[source]
+
+        coeffs = [self.wiring.inputs(p.name, of) for p in self.participants]
+        for p, c in zip(self.participants, coeffs, strict=True):
+            p.begin_step(self.step, n, c)
+        self._accept({p.name: p.end_step() for p in self.participants})
         return self._single
 
 
 class GaussSeidel(Master):
     def advance(self) -> StepStats:
         n = self.cfg.n_micro
-        y1 = self.first.step(self.step, n, self._inputs_extrapolated(self.first))
-        y2 = self.second.step(self.step, n, interpolation_coeffs(self.latest(self.first), y1))
-        self._accept({self.first.name: y1, self.second.name: y2})
+        fresh: dict[str, np.ndarray] = {}
+
+        def of(source: str) -> np.ndarray:
+            if source in fresh:
+                return interpolation_coeffs(self.history[source][0], fresh[source])
+            return self._extrapolated(source)
+
+        for p in self.order:
+            fresh[p.name] = p.step(self.step, n, self.wiring.inputs(p.name, of))
+        self._accept(fresh)
         return self._single
 
 
 class Iterative(Master):
-    """Repeat the Gauss-Seidel step from restored states until the input of the first participant
-    (x, the second's output at t + h) and the first's own outputs both stop changing."""
+    """Repeat the Gauss-Seidel step from restored states until the predicted inputs (the outputs,
+    at t + h, of every participant that feeds one before it in the order: in the paper's case the
+    second's, the first's input) and all other outputs stop changing."""
 
-    def __init__(self, robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> None:
-        super().__init__(robot, workpiece, cfg)
-        scale = self.tolerance[self.second.name]
+    def __init__(self, participants: Sequence[Participant], cfg: CouplingConfig, wiring: Wiring | None = None) -> None:
+        super().__init__(participants, cfg, wiring)
+        at = {p.name: i for i, p in enumerate(self.order)}
+        lagged = {s for p in self.order for s in self.wiring.sources[p.name] if at[s] >= at[p.name]}
+        self.lagged = tuple(p for p in self.order if p.name in lagged)  # their outputs are predicted
+        self._need_tolerances([p.name for p in self.participants])
+        scale = _stack([self.tolerance[p.name] for p in self.lagged]) if self.lagged else np.zeros(0)
         self.acc = acceleration.make(cfg.acceleration, scale, cfg.relaxation, cfg.iqn_reuse)
+        bounds = np.cumsum([0] + [port_size(p.outputs) for p in self.lagged]).tolist()
+        self._slices = {p.name: slice(a, b) for p, a, b in zip(self.lagged, bounds[:-1], bounds[1:], strict=True)}
+
+    def _part(self, x: np.ndarray, name: str) -> np.ndarray:
+        return x if len(self.lagged) == 1 else x[self._slices[name]]
 
     def advance(self) -> StepStats:
         cfg = self.cfg
         n = cfg.n_micro
-        first, second = self.first, self.second
-        first.save()
-        second.save()
+        order, lagged = self.order, self.lagged
+        for p in order:
+            p.save()
         self.acc.start_step()
-        coeffs = self._inputs_extrapolated(first)
-        x = coeffs.sum(axis=0)  # the first's input at s = 1
-        start_second = self.latest(second)
-        start_first = self.latest(first)
-        y1_prev: np.ndarray | None = None
-        n_first = len(first.outputs)
-        n_ports = n_first + len(second.outputs)
-        residual = np.full(n_ports, np.inf)
+        predicted = {p.name: self._extrapolated(p.name) for p in lagged}
+        x = _stack([predicted[p.name].sum(axis=0) for p in lagged]) if lagged else np.zeros(0)  # at s = 1
+        start = {p.name: self.latest(p) for p in order}
+        fresh: dict[str, np.ndarray] = {}
+
+        def of(source: str) -> np.ndarray:
+            if source in fresh:
+                return interpolation_coeffs(start[source], fresh[source])
+            return predicted[source]
+
+        previous: dict[str, np.ndarray] | None = None
+        residual = np.full(self.n_ports, np.inf)
         converged = False
         k = 0
         while True:
-            y1 = first.step(self.step, n, coeffs)
-            y2 = second.step(self.step, n, interpolation_coeffs(start_first, y1))
+            fresh = {}
+            for p in order:
+                fresh[p.name] = p.step(self.step, n, self.wiring.inputs(p.name, of))
             k += 1
-            residual = np.zeros(n_ports)  # (first's ports, second's): kept in the step's stats
-            worst = self._residual(residual, n_first, second, y2, x)
-            if y1_prev is not None:
-                worst = worse(self._residual(residual, 0, first, y1, y1_prev), worst)
+            residual = np.zeros(self.n_ports)  # per output port, in the order: kept in the step's stats
+            worst = -math.inf
+            for p in order:
+                y = fresh[p.name]
+                if p.name in self._slices:
+                    worst = worse(self._residual(residual, self.offsets[p.name], p, y, self._part(x, p.name)), worst)
+                elif previous is not None:
+                    worst = worse(self._residual(residual, self.offsets[p.name], p, y, previous[p.name]), worst)
             if worst <= 1.0:
                 converged = True
                 break
@@ -267,77 +323,77 @@ class Iterative(Master):
                 break
             if not math.isfinite(worst):  # the largest is finite only if all are
                 break
-            x = self.acc.update(x, y2)
-            y1_prev = y1
-            first.restore()
-            second.restore()
-            coeffs = interpolation_coeffs(start_second, x)
+            x = self.acc.update(x, _stack([fresh[p.name] for p in lagged]))
+            previous = fresh
+            for p in order:
+                p.restore()
+            predicted = {p.name: interpolation_coeffs(start[p.name], self._part(x, p.name)) for p in lagged}
         if not converged:
             self._not_converged(k, residual)
-        self._accept({first.name: y1, second.name: y2})
+        self._accept(fresh)
         return StepStats(k, residual, converged)
 
 
 class ParallelIterative(Master):
     """Repeat the Jacobi step from restored states until each participant's outputs match the
-    inputs the other was given (the predictions at t + h) within per-signal tolerances. The
-    predictions of both signals form one vector, updated by the acceleration as a whole."""
+    predictions its targets were given (at t + h) within per-signal tolerances. The predictions
+    of all signals form one vector, updated by the acceleration as a whole."""
 
-    def __init__(self, robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> None:
-        super().__init__(robot, workpiece, cfg)
-        self.order = (self.first, self.second)
-        scale = np.concatenate([self.tolerance[p.name] for p in self.order])
-        self.acc = acceleration.make(cfg.acceleration, scale, cfg.relaxation, cfg.iqn_reuse)
-        self.split = port_size(self.first.outputs)
+    def __init__(self, participants: Sequence[Participant], cfg: CouplingConfig, wiring: Wiring | None = None) -> None:
+        super().__init__(participants, cfg, wiring)
+        feeding = set(self.wiring.feeding)
+        self.stacked = tuple(p for p in self.order if p.name in feeding)
+        self._need_tolerances([p.name for p in self.stacked])
+        self.acc = acceleration.make(cfg.acceleration, _stack([self.tolerance[p.name] for p in self.stacked]),
+                                     cfg.relaxation, cfg.iqn_reuse)
+        bounds = np.cumsum([0] + [port_size(p.outputs) for p in self.stacked]).tolist()
+        self._slices = {p.name: slice(a, b) for p, a, b in zip(self.stacked, bounds[:-1], bounds[1:], strict=True)}
 
     def advance(self) -> StepStats:
         cfg = self.cfg
         n = cfg.n_micro
-        a, b = self.order
-        a.save()
-        b.save()
+        order, stacked = self.order, self.stacked
+        for p in order:
+            p.save()
         self.acc.start_step()
-        c_a = self._inputs_extrapolated(a)  # a's inputs: b's outputs, predicted
-        c_b = self._inputs_extrapolated(b)
-        x = np.concatenate([c_b.sum(axis=0), c_a.sum(axis=0)])  # predictions of (a's, b's) outputs at s = 1
-        start_a, start_b = self.latest(a), self.latest(b)
-        n_a = len(a.outputs)
-        n_ports = n_a + len(b.outputs)
-        residual = np.full(n_ports, np.inf)
+        predicted = {p.name: self._extrapolated(p.name) for p in stacked}
+        x = np.concatenate([predicted[p.name].sum(axis=0) for p in stacked])  # predictions at s = 1
+        start = {p.name: self.latest(p) for p in order}
+        residual = np.full(self.n_ports, np.inf)
         converged = False
         k = 0
         while True:
-            a.begin_step(self.step, n, c_a)
-            b.begin_step(self.step, n, c_b)
-            y_a = a.end_step()
-            y_b = b.end_step()
+            for p in order:
+                p.begin_step(self.step, n, self.wiring.inputs(p.name, predicted.__getitem__))
+            fresh = {p.name: p.end_step() for p in order}
             k += 1
-            y = np.concatenate([y_a, y_b])
-            residual = np.empty(n_ports)
-            worst = worse(self._residual(residual, 0, a, y_a, x[:self.split]),
-                          self._residual(residual, n_a, b, y_b, x[self.split:]))
+            y = np.concatenate([fresh[p.name] for p in stacked])
+            residual = np.zeros(self.n_ports)
+            worst = -math.inf
+            for p in stacked:
+                worst = worse(self._residual(residual, self.offsets[p.name], p, fresh[p.name], x[self._slices[p.name]]),
+                              worst)
             if worst <= 1.0:
                 converged = True
                 break
             if k >= cfg.max_iterations or not math.isfinite(worst):
                 break
             x = self.acc.update(x, y)
-            a.restore()
-            b.restore()
-            c_a = interpolation_coeffs(start_b, x[self.split:])
-            c_b = interpolation_coeffs(start_a, x[:self.split])
+            for p in order:
+                p.restore()
+            predicted = {p.name: interpolation_coeffs(start[p.name], x[self._slices[p.name]]) for p in stacked}
         if not converged:
             self._not_converged(k, residual)
-        self._accept({a.name: y_a, b.name: y_b})
+        self._accept(fresh)
         return StepStats(k, residual, converged)
 
 
-def make(robot: Participant, workpiece: Participant, cfg: CouplingConfig) -> Master:
+def make(participants: Sequence[Participant], cfg: CouplingConfig, wiring: Wiring | None = None) -> Master:
     if cfg.scheme in ("iterative", "parallel-iterative"):
         warm_up()
     cls = {"jacobi": Jacobi, "gauss-seidel": GaussSeidel, "iterative": Iterative,
            "parallel-iterative": ParallelIterative}[cfg.scheme]
-    return cls(robot, workpiece, cfg)
+    return cls(participants, cfg, wiring)
 
 
 __all__ = ["CouplingConfig", "Master", "Jacobi", "GaussSeidel", "Iterative", "ParallelIterative", "StepStats", "make",

@@ -25,6 +25,7 @@ import msgspec
 import numpy as np
 
 from cosim import algorithms, codec
+from cosim.coupling import Wiring
 from cosim.participant import Participant, Port
 from cosim.records import RESTORE, SAVE, RecordBuffer
 from cosim.scenario import Scenario
@@ -286,9 +287,9 @@ class Stepper:
         self.send_hello = lambda flag: send_output(encode(Output(run=bus.run, name=model.name, instance=instance,
                                                                  step=HELLO, iteration=flag, outputs=[])))
         self.barrier_timeout = barrier_timeout(start.step_timeout_s)
-        by_name = {p.name: p for p in members}
-        self.algorithm = algorithms.make(by_name["robot"], by_name["workpiece"],
-                                         algorithms.CouplingConfig.from_scenario(sc))
+        # every copy of the algorithm sees the participants in the master's order (its start's)
+        self.algorithm = algorithms.make(members, algorithms.CouplingConfig.from_scenario(sc),
+                                         Wiring.declared(members, sc.connections))
 
     def barrier(self, timeout_s: float) -> None:
         """Before step 0: every peer must receive this participant's outputs, and the other way

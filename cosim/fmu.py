@@ -215,6 +215,7 @@ class FmuParticipant(Participant):
         self.in_refs, self.out_refs = match(self.desc, role)
         _refuse_iterative(self.desc, sc)
         self.name, self.inputs, self.outputs, self.columns = role.name, role.inputs, role.outputs, role.columns
+        self.work_sign = role.work_sign
         self.micro_step = sc.micro_step
         observed = [(i, v.valueReference) for i, c in enumerate(role.columns)
                     if (v := self.desc.variables.get(c)) is not None and v.causality in ("output", "local")]

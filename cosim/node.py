@@ -205,6 +205,7 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
 
     # --- stepping: outputs straight to the peers, records in blocks to the master -------------
     try:
+        cpu_started = time.process_time()
         Stepper(model, sc, start, bus, instance, stats, control, reject, log, outputs, grants).run()
     except Ended:
         pass  # the master's stop (or its leaving) is handled below
@@ -241,6 +242,7 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
             if (stop := decoded("stop", payload)) is None:
                 continue
             stats["cpu_s"] = time.process_time()
+            stats["stepping_cpu_s"] = stats["cpu_s"] - cpu_started
             stats["refused"] = bus.refused_total
             stats["counters"] = model.counters()
             bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Self
 import numpy as np
 
 if TYPE_CHECKING:
-    from cosim.scenario import Scenario
+    from cosim.scenario import Scenario, Sections
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,9 @@ class Participant(ABC):
     outputs: tuple[Port, ...] = ()
     columns: tuple[str, ...] = ()  # time-series columns filled by ``observe``
     micro_step: float = 0.0
+    # +1 or -1: the two sides of an interface report its work (``interface_work``) under opposite
+    # signs here, so that a run's energy residual is the signed sum over its participants
+    work_sign: float = 1.0
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> Self:
@@ -65,6 +68,13 @@ class Participant(ABC):
         participants that stand for one in another process (the data plane's peers, the master's
         checked records) are built from the run instead and keep this default."""
         raise NotImplementedError(f"{cls.__name__} is not built from a scenario")
+
+    @classmethod
+    def ports_for(cls, sc: Sections) -> tuple[tuple[Port, ...], tuple[Port, ...]]:
+        """The (inputs, outputs) the model built from ``sc`` has: what a master expects of a
+        participant process before its model exists (its announcement carries the class's). A
+        model whose ports depend on its sections (a workpiece on a fixture) says so here."""
+        return cls.inputs, cls.outputs
 
     @abstractmethod
     def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray: ...

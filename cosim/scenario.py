@@ -34,7 +34,7 @@ class Field:
     researcher would simulate and narrow enough that no value makes a run allocate gigabytes or
     loop for days (further bounds on combinations are in :func:`_derived_checks`)."""
 
-    kind: str  # "float", "int", "str", "bool", "vec3" (3 floats), "floats" (list of floats)
+    kind: str  # "float", "int", "str", "bool", "vec3" (3 floats), "floats" (list of floats), "names" (list of names)
     lo: float = -math.inf
     hi: float = math.inf
     default: Any = _REQUIRED
@@ -144,8 +144,13 @@ SPEC: dict[str, dict[str, Field]] = {
         "macro_step_s": _f(1e-8, 1.0, "s", lo_open=False,
                            doc="communication step h, a whole multiple of the micro step"),
         "scheme": Field("str", default="iterative", choices=SCHEMES),
-        "first": Field("str", default="robot", choices=("robot", "workpiece"),
-                       doc="who steps first in gauss-seidel and iterative"),
+        "participants": Field("names", default=["robot", "workpiece"],
+                              doc="the participants, each a model that reads its own sections (master_node.harness."
+                                  "PARTICIPANTS), initialised in this order: one whose outputs at t = 0 need its inputs "
+                                  "(the workpiece) after its sources"),
+        "first": Field("str", default="robot", doc="who steps first in gauss-seidel and iterative (one of participants)"),
+        "order": Field("names", default=[], doc="gauss-seidel and iterative: the order of all participants (default: "
+                                               "first, then the others as declared)"),
         "extrapolation": _int(0, 2, 1, doc="order of the input extrapolation for whoever steps first"),
         "acceleration": Field("str", default="none", choices=ACCELERATIONS, doc="iterative scheme only"),
         "relaxation": _f(0, 1, "", 0.5, doc="constant relaxation factor; first factor of aitken and iqn-ils"),
@@ -210,6 +215,26 @@ class Scenario:
         return self.n_steps // self.micro_per_macro
 
     @property
+    def participants(self) -> list[str]:
+        return list(self.data["cosim"]["participants"])
+
+    @property
+    def connections(self) -> list[dict[str, Any]]:
+        """The declared ``[[connections]]`` (empty: by port name, cosim.coupling)."""
+        tables: list[dict[str, Any]] = self.data.get(CONNECTIONS, [])  # type: ignore[assignment]
+        return list(tables)
+
+    @property
+    def order(self) -> list[str]:
+        """Who steps first, second ...: ``cosim.order``, else ``cosim.first`` and the others as declared."""
+        c = self.data["cosim"]
+        if c["order"]:
+            return list(c["order"])
+        names = self.participants
+        head = [c["first"]] if c["first"] in names else []
+        return head + [n for n in names if n not in head]
+
+    @property
     def feed_speed(self) -> float:
         """Nominal feed speed in m/s: f_z * N * rpm / 60."""
         c = self.data["cutting"]
@@ -262,6 +287,12 @@ def _check_field(key: str, spec: Field, value: Any) -> Any:
         if spec.choices and value not in spec.choices:
             raise _bad(key, value, "one of " + ", ".join(repr(c) for c in spec.choices))
         return value
+    if spec.kind == "names":
+        if not isinstance(value, list) or not all(isinstance(v, str) and v.isidentifier() for v in value):
+            raise _bad(key, value, "a list of names (letters, digits, _)")
+        if len(value) > 64 or len(set(value)) != len(value):
+            raise _bad(key, value, "at most 64 names, each once")
+        return list(value)
     if spec.kind == "bool":
         if not isinstance(value, bool):
             raise _bad(key, value, "true or false")
@@ -286,11 +317,13 @@ def validate(raw: dict[str, Any], source: str = "<memory>") -> dict[str, dict[st
     if not isinstance(raw, dict):
         raise ScenarioError(f"{source}: expected a TOML table at the top level")
     for section in raw:
-        if section not in SPEC:
-            raise _bad(section, "[...]", "a known section (" + ", ".join(SPEC) + ")")
-    out: dict[str, dict[str, Any]] = {}
+        if section not in SPEC and section != CONNECTIONS:
+            raise _bad(section, "[...]", "a known section (" + ", ".join([*SPEC, f"[[{CONNECTIONS}]]"]) + ")")
+    out: dict[str, Any] = {CONNECTIONS: _connections(raw.get(CONNECTIONS, []))}
     for section, fields in SPEC.items():
         given = raw.get(section)
+        if given is None and all(f.default is not _REQUIRED for f in fields.values()):
+            given = {}  # a section of defaults only may be left out
         if given is None:
             raise ScenarioError(f"[{section}]: missing section")
         if not isinstance(given, dict):
@@ -312,7 +345,53 @@ def validate(raw: dict[str, Any], source: str = "<memory>") -> dict[str, dict[st
     return out
 
 
-def _cross_checks(d: dict[str, dict[str, Any]]) -> None:
+CONNECTIONS = "connections"  # [[connections]]: from = "p.output", to = "q.input", abs_tol = (optional)
+
+
+def _port_ref(key: str, value: Any) -> str:
+    if not isinstance(value, str) or value.count(".") != 1 or not all(x.isidentifier() for x in value.split(".")):
+        raise _bad(key, value, "a port as \"participant.port\"")
+    return value
+
+
+def _connections(given: Any) -> list[dict[str, Any]]:
+    """``[[connections]]``: output port -> input port, each an SSP-style entry; the ports, units
+    and sizes are checked against the participants' (cosim.coupling) once they are known."""
+    if not isinstance(given, list) or not all(isinstance(c, dict) for c in given):
+        raise _bad(CONNECTIONS, given, "an array of tables [[connections]] with from = \"p.out\", to = \"q.in\"")
+    if len(given) > 256:
+        raise _bad(CONNECTIONS, f"[{len(given)} tables]", "at most 256")
+    out = []
+    for i, c in enumerate(given):
+        key = f"connections[{i}]"
+        for k in c:
+            if k not in ("from", "to", "abs_tol"):
+                raise _bad(f"{key}.{k}", c[k], "a known key of a connection (from, to, abs_tol)")
+        for k in ("from", "to"):
+            if k not in c:
+                raise ScenarioError(f"{key}.{k}: missing key (a port as \"participant.port\")")
+        item: dict[str, Any] = {"from": _port_ref(f"{key}.from", c["from"]), "to": _port_ref(f"{key}.to", c["to"])}
+        if "abs_tol" in c:
+            item["abs_tol"] = _number(f"{key}.abs_tol", c["abs_tol"], Field("float", 0, 1e6, lo_open=True))
+        out.append(item)
+    return out
+
+
+def _cross_checks(d: dict[str, Any]) -> None:
+    c = d["cosim"]
+    names = c["participants"]
+    if not names:
+        raise _bad("cosim.participants", names, "at least one participant")
+    if c["first"] not in names and (c["first"] != "robot" or c["order"]):
+        raise _bad("cosim.first", c["first"], "one of cosim.participants (" + ", ".join(names) + ")")
+    if c["order"] and sorted(c["order"]) != sorted(names):
+        raise _bad("cosim.order", c["order"], "every one of cosim.participants (" + ", ".join(names) + ") once")
+    for i, conn in enumerate(d[CONNECTIONS]):
+        for k in ("from", "to"):
+            who = conn[k].split(".")[0]
+            if who not in names:
+                raise _bad(f"connections[{i}].{k}", conn[k], "a port of one of cosim.participants (" + ", ".join(names)
+                           + ")")
     tool, cut, sc = d["tool"], d["cutting"], d["scenario"]
     pitch = tool["pitch_deg"]
     if len(pitch) != tool["flutes"]:

@@ -51,6 +51,13 @@ NAMES = tuple(name for name, _ in COLUMNS)
 INDEX = {name: i for i, name in enumerate(NAMES)}
 DTYPE = np.dtype([(name, "<f8") for name in NAMES])
 DOFS = tuple(f"q{i}_m" for i in range(1, 10))
+
+
+def dtype_with(columns: list[str]) -> np.dtype:
+    """The format with the columns of participants beyond the paper's two (a fixture's, say)
+    after the paper's own, in the order given: the paper's runs keep ``DTYPE`` exactly."""
+    extra = [c for c in dict.fromkeys(columns) if c not in INDEX]
+    return DTYPE if not extra else np.dtype([(name, "<f8") for name in (*NAMES, *extra)])
 FILENAME = "timeseries.npy"
 
 

@@ -13,16 +13,17 @@ from __future__ import annotations
 import importlib
 import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cosim import __version__, algorithms, interrupts
+from cosim import __version__, algorithms, interrupts, timeseries
+from cosim.coupling import Wiring, WiringError
 from cosim.participant import Participant
 from cosim.scenario import Scenario
-from cosim.timeseries import INDEX, NAMES, TimeSeriesWriter
+from cosim.timeseries import TimeSeriesWriter
 
 FLUSH_S = 1.0  # at most this long between two writes of rows: what a kill -9 can lose
 
@@ -31,7 +32,21 @@ FLUSH_S = 1.0  # at most this long between two writes of rows: what a kill -9 ca
 PARTICIPANTS = {
     "robot": "robot_node.participant:RobotParticipant",
     "workpiece": "workpiece_node.participant:WorkpieceParticipant",
+    "fixture": "fixture_node.participant:FixtureParticipant",
 }
+
+
+def node_module(role: str) -> str:
+    """The package whose ``python -m`` runs the role's participant process."""
+    return PARTICIPANTS[role].partition(":")[0].rsplit(".", 1)[0]
+
+
+def unknown_participants(sc: Scenario) -> str | None:
+    """A one-line refusal if the scenario names a participant no model implements."""
+    bad = [n for n in sc.participants if n not in PARTICIPANTS]
+    if bad:
+        return f"cosim.participants: {', '.join(map(repr, bad))}: expected models of {', '.join(PARTICIPANTS)}"
+    return None
 
 
 def participant_class(role: str) -> type[Participant]:
@@ -95,7 +110,9 @@ def summary(sc: Scenario, result: RunResult, kind: str) -> dict:
         "overrides": sc.overrides,
         "version": __version__,
         "scheme": c["scheme"],
-        "first": c["first"],
+        "participants": sc.participants,
+        "order": sc.order,
+        "first": sc.order[0],
         "extrapolation": c["extrapolation"],
         "acceleration": c["acceleration"],
         "micro_step_s": sc.micro_step,
@@ -116,14 +133,14 @@ def summary(sc: Scenario, result: RunResult, kind: str) -> dict:
 
 def iteration_dtype(master: algorithms.Master) -> np.dtype:
     fields = [("t_s", "<f8"), ("iterations", "<f8"), ("converged", "<f8")]
-    for p in (master.first, master.second):
+    for p in master.order:
         fields += [(f"residual_{p.name}_{port.name}", "<f8") for port in p.outputs]
-    fields += [("work_robot_J", "<f8"), ("work_workpiece_J", "<f8")]
+    fields += [(f"work_{p.name}_J", "<f8") for p in master.participants]
     return np.dtype(fields)
 
 
 def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] | None = None,
-        participants: tuple[Participant, Participant] | None = None, chunk: int = 4096,
+        participants: Sequence[Participant] | None = None, chunk: int = 4096,
         started: Callable[[algorithms.Master], None] | None = None,
         after_step: Callable[[int], None] | None = None, tally: Tally | None = None,
         flush_s: float = FLUSH_S) -> RunResult:
@@ -136,22 +153,29 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     tally = tally if tally is not None else Tally()
-    robot, workpiece = participants or (load_participant("robot", sc), load_participant("workpiece", sc))
-    master = algorithms.make(robot, workpiece, algorithms.CouplingConfig.from_scenario(sc))
+    members = list(participants) if participants is not None else [load_participant(n, sc) for n in sc.participants]
+    try:
+        wiring = Wiring.declared(members, sc.connections)
+    except WiringError as exc:
+        raise algorithms.CouplingError(str(exc)) from None
+    master = algorithms.make(members, algorithms.CouplingConfig.from_scenario(sc), wiring)
     master.initialize()
     if started is not None:
         started(master)
     total = sc.n_macro
     it_dtype = iteration_dtype(master)
-    cols = {p.name: np.array([INDEX[c] for c in p.columns]) for p in (robot, workpiece)}
-    obs = {p.name: np.zeros(len(p.columns)) for p in (robot, workpiece)}
-    rows = np.zeros((chunk, len(NAMES)))
+    ts_dtype = timeseries.dtype_with([c for p in members for c in p.columns])
+    index = {name: i for i, name in enumerate(ts_dtype.names or ())}
+    cols = {p.name: np.array([index[c] for c in p.columns], dtype=np.int64) for p in members}
+    obs = {p.name: np.zeros(len(p.columns)) for p in members}
+    rows = np.zeros((chunk, len(index)))
     its = np.zeros((chunk, len(it_dtype.names or ())))
-    n_res = its.shape[1] - 5
+    n_res = master.n_ports
+    signs = [p.work_sign for p in members]
     pending = Tally()  # the steps in the buffer, added to ``tally`` once on disk
     broken: list[bool] = []  # a write failed: the files end there
 
-    observers = [(p, obs[p.name], cols[p.name]) for p in (robot, workpiece)]
+    observers = [(p, obs[p.name], cols[p.name]) for p in members]
 
     def fill(i: int, t: float) -> None:
         row = rows[i]
@@ -161,7 +185,7 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
             row[idx] = values
 
     tally.start = time.perf_counter()
-    with TimeSeriesWriter(out / "timeseries.npy", total + 1) as ts, \
+    with TimeSeriesWriter(out / "timeseries.npy", total + 1, ts_dtype) as ts, \
             TimeSeriesWriter(out / "iterations.npy", total, it_dtype) as itw, warnings.catch_warnings():
         warnings.simplefilter("ignore", algorithms.ConvergenceWarning)  # counted and reported instead
 
@@ -193,17 +217,18 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
         try:
             for done in range(1, total + 1):
                 stats = master.advance()
-                t = master.step * robot.micro_step
+                t = master.step * master.micro_step
                 fill(n, t)
-                w_r = robot.interface_work()
-                w_w = workpiece.interface_work()
                 its[n, 0] = t
                 its[n, 1] = stats.iterations
                 its[n, 2] = stats.converged
                 its[n, 3:3 + n_res] = stats.residual
-                its[n, -2] = w_r
-                its[n, -1] = w_w
-                pending.energy += w_r - w_w
+                energy = 0.0
+                for j, p in enumerate(members):
+                    w = p.interface_work()
+                    its[n, 3 + n_res + j] = w
+                    energy += w if signs[j] > 0 else -w
+                pending.energy += energy
                 pending.sum_iterations += stats.iterations
                 pending.max_iterations = max(pending.max_iterations, stats.iterations)
                 pending.not_converged += not stats.converged
@@ -224,7 +249,7 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
         flush(n)
         if progress is not None:
             progress(total, total)
-    tally.counters = {p.name: p.counters() for p in (robot, workpiece)}
-    for p in (robot, workpiece):
+    tally.counters = {p.name: p.counters() for p in members}
+    for p in members:
         p.close()
     return tally.result()

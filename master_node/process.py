@@ -3,10 +3,10 @@
 Protocol, master side (docs/protocol.md):
 
 1. declare the master's liveliness token, collect announcements of the participants the run
-   needs (``ROLES``); refuse a schema version or ports that do not fit, with one line;
-   ignore (and log) a second instance of a name already accepted;
-2. ``init`` each accepted instance with the scenario (the robot first: the workpiece needs the
-   robot's outputs at t = 0), wait for ``ready``;
+   needs (the scenario's ``cosim.participants``); refuse a schema version or ports that do not
+   fit its connections, with one line; ignore (and log) a second instance of a name already accepted;
+2. ``init`` each accepted instance with the scenario in the declared order (the robot before the
+   workpiece: the workpiece needs the robot's outputs at t = 0), wait for ``ready``;
 3. ``start`` each with every participant's instance, ports and outputs at t = 0 and the first
    grant; the participants then step on their own, outputs straight to each other;
 4. run the scheme's algorithm once more on the records the participants send (``results``
@@ -34,11 +34,13 @@ from pathlib import Path
 
 from cosim import algorithms, auth, codec, interrupts, timeseries
 from cosim.algorithms import CouplingError
+from cosim.coupling import Wiring, WiringError
 from cosim.extras import missing
 from cosim.observer import RERUN_SINKS, Feed
+from cosim.participant import Port
 from cosim.progress import Progress, Reminder
 from cosim.rundir import OutputError, begin, check_writable, check_writable_file, finish, prepare_out, storage_reason
-from cosim.scenario import ScenarioError, load
+from cosim.scenario import Scenario, ScenarioError, load
 from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, endpoints, process_config
 from cosim.usage import (
     INIT_TIMEOUT_RANGE,
@@ -54,7 +56,6 @@ from master_node.remote import Checked, Inbox, ParticipantLostError
 from master_node.watchdog import Watchdog, local_pid, wall_deadline
 from schemas.messages import Announce, Grant, Peer, Start, Stop
 
-ROLES = ("robot", "workpiece")
 BATCH = 64  # records per results message: the master checks behind the data plane, in blocks
 WINDOW = 2048  # macro steps the participants may run ahead of the master's checks
 log = logging.getLogger("cosim.master")
@@ -64,22 +65,21 @@ class HandshakeError(RuntimeError):
     pass
 
 
-def _ports(ports: list) -> list[tuple[str, str, int]]:
-    return [(p.name, p.unit, p.size) for p in ports]
-
-
-def collect(bus: Bus, timeout_s: float, endpoint: str = DEFAULT_ENDPOINT) -> dict[str, Announce]:
+def collect(bus: Bus, timeout_s: float, endpoint: str,
+            expected: dict[str, tuple[tuple[Port, ...], tuple[Port, ...]]]) -> dict[str, Announce]:
     """Announcements of the participants the run needs, first instance of each name wins; every
     few seconds a line saying which are missing and how to start them (``endpoint``: where they
     reach this master)."""
+    roles = tuple(expected)
+    template = {r: (harness.participant_class(r).inputs, harness.participant_class(r).outputs) for r in roles}
     inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     bus.subscribe(bus.key("*", "announce"), lambda key, payload: inbox.put(payload))
     accepted: dict[str, Announce] = {}
     deadline = time.monotonic() + timeout_s
     remind = Reminder(log.info)
-    while len(accepted) < len(ROLES):
+    while len(accepted) < len(roles):
         left = deadline - time.monotonic()
-        missing = [r for r in ROLES if r not in accepted]
+        missing = [r for r in roles if r not in accepted]
         if left <= 0:
             raise HandshakeError(f"no announcement from {', '.join(missing)} in run {bus.run!r} within {timeout_s:g} s")
         wait = remind(f"waiting for {', '.join(missing)} to announce in run {bus.run!r} on {endpoint} "
@@ -93,8 +93,8 @@ def collect(bus: Bus, timeout_s: float, endpoint: str = DEFAULT_ENDPOINT) -> dic
             ann = codec.decode("announce", payload, bus.run)
         except codec.DecodeError as exc:
             raise HandshakeError(f"refused an announcement: {exc}") from None
-        if ann.name not in ROLES:
-            log.warning("ignored participant %r: this run needs %s", ann.name, ", ".join(ROLES))
+        if ann.name not in roles:
+            log.warning("ignored participant %r: this run needs %s", ann.name, ", ".join(roles))
             continue
         if ann.name in accepted:
             if ann.instance != accepted[ann.name].instance:
@@ -103,12 +103,37 @@ def collect(bus: Bus, timeout_s: float, endpoint: str = DEFAULT_ENDPOINT) -> dic
             continue
         accepted[ann.name] = ann
         log.info("%s joined: instance %s, pid %d on %s", ann.name, ann.instance, ann.pid, ann.host)
-    robot, wp = accepted["robot"], accepted["workpiece"]
-    for a, b in ((robot, wp), (wp, robot)):
-        if _ports(a.outputs) != _ports(b.inputs):
-            raise HandshakeError(f"ports do not match: {a.name} outputs {_ports(a.outputs)}, "
-                                 f"{b.name} inputs {_ports(b.inputs)}")
-    return accepted
+    for r in roles:
+        ann, want = accepted[r], expected[r]
+        if (_ports(ann.inputs), _ports(ann.outputs)) not in (want, template[r]):
+            raise HandshakeError(f"ports do not fit: {r} announced inputs ({_desc(_ports(ann.inputs))}), outputs "
+                                 f"({_desc(_ports(ann.outputs))}); this run's {r} has inputs ({_desc(want[0])}), "
+                                 f"outputs ({_desc(want[1])})")
+    return {r: accepted[r] for r in roles}
+
+
+def _desc(ports: tuple[Port, ...]) -> str:
+    return ", ".join(f"{p.name}[{p.size}] {p.unit}" for p in ports)
+
+
+def _ports(ports: list) -> tuple[Port, ...]:
+    return tuple(Port(p.name, p.unit, p.size) for p in ports)
+
+
+def expected_ports(sc: Scenario) -> dict[str, tuple[tuple[Port, ...], tuple[Port, ...]]]:
+    """Each participant's (inputs, outputs) in this scenario, checked against its connections
+    (HandshakeError): what the master holds them to, whatever their announcements said."""
+    ports = {r: harness.participant_class(r).ports_for(sc) for r in sc.participants}
+    try:
+        Wiring.declared([_Named(r, *p) for r, p in ports.items()], sc.connections)
+    except WiringError as exc:
+        raise HandshakeError(str(exc)) from None
+    return ports
+
+
+class _Named:
+    def __init__(self, name: str, inputs: tuple[Port, ...], outputs: tuple[Port, ...]) -> None:
+        self.name, self.inputs, self.outputs = name, inputs, outputs
 
 
 def router_answers(bus: Bus, timeout_s: float) -> str | None:
@@ -130,8 +155,10 @@ class Granter:
         self.total = total
         self.timeout = step_timeout_s
         self.granted = min(WINDOW, total)
+        self.cpu_started: float | None = None
 
     def started(self, master: object) -> None:
+        self.cpu_started = time.process_time()  # the master's CPU from here is the stepping's
         peers = [Peer(name=m.name, instance=m.instance, inputs=codec.ports(m.inputs), outputs=codec.ports(m.outputs),
                       y0=[] if m.y0 is None else m.y0.tolist()) for m in self.members.values()]
         for m in self.members.values():
@@ -212,6 +239,9 @@ def _main(argv: list[str] | None) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if (problem := harness.unknown_participants(sc)) is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     try:
         key = auth.load()  # no key, no run: before anything is made
     except auth.RunKeyError as exc:
@@ -274,20 +304,25 @@ def _main(argv: list[str] | None) -> int:
     network_gone = False
     watchdog: Watchdog | None = None
     progress: Progress | None = None
+    granter: Granter | None = None
     try:
         bus.token("master", uuid.uuid4().hex[:12])
         reach = endpoints(args.connect, "COSIM_CONNECT") or endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
         if sc["cosim"]["scheme"] in ("iterative", "parallel-iterative"):
             algorithms.warm_up()  # numba's first call (~0.3 s) while the participants start, not after
-        announced = collect(bus, args.init_timeout, reach[0])
+        expected = expected_ports(sc)
+        roles = tuple(expected)
+        announced = collect(bus, args.init_timeout, reach[0], expected)
         router = router_answers(bus, 1.0)
         # participants on this host: hung when they get no CPU time for the step timeout, and
         # a wall-clock deadline wide enough for a loaded machine (master_node.watchdog)
         watched = {n: p for n, a in announced.items() if (p := local_pid(a.host, a.pid, a.role)) is not None}
-        step_wall = wall_deadline(args.step_timeout) if len(watched) == len(ROLES) else args.step_timeout
+        step_wall = wall_deadline(args.step_timeout) if len(watched) == len(roles) else args.step_timeout
         watchdog = Watchdog(watched, args.step_timeout, inbox.lost)
-        for name in ROLES:
-            proxies[name] = Checked(inbox, announced[name], sc.data, sc.micro_step, step_wall, args.init_timeout)
+        for name in roles:
+            proxies[name] = Checked(inbox, announced[name], sc.data, sc.micro_step, step_wall, args.init_timeout,
+                                    expected[name])
+            proxies[name].work_sign = harness.participant_class(name).work_sign
 
         def on_liveliness(key: str, alive: bool) -> None:
             parts = key.split("/")  # cosim/<run>/<name>/alive/<instance>
@@ -298,7 +333,7 @@ def _main(argv: list[str] | None) -> int:
         progress = Progress("master", sc.n_macro, enabled=not args.quiet)
         granter = Granter(bus, proxies, sc.n_macro, step_wall)
         watchdog.start()
-        harness.run(sc, out, progress=progress, participants=(proxies["robot"], proxies["workpiece"]),
+        harness.run(sc, out, progress=progress, participants=[proxies[n] for n in roles],
                     started=granter.started, after_step=granter.after_step, tally=tally)
         interrupts.finishing()
         status, reason, code = "ok", "run complete", 0
@@ -348,6 +383,8 @@ def _main(argv: list[str] | None) -> int:
                    sealed=bus.sealed, key_id=auth.fingerprint(bus.secret) if bus.secret is not None else None,
                    refused=refused, attacked=bool(bus.refused) or len(refused) > 1,
                    master_cpu_s=round(time.process_time(), 3), incomplete=incomplete,
+                   master_stepping_cpu_s=None if granter is None or granter.cpu_started is None else
+                   round(time.process_time() - granter.cpu_started, 3),
                    participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
                                  for n, p in proxies.items()})
     if not finish(out, summary) and code == 0:

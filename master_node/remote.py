@@ -140,13 +140,18 @@ class Checked(Participant):
     """A participant in another process, as the master's copy of the algorithm sees it."""
 
     def __init__(self, inbox: Inbox, announce: Announce, scenario: dict[str, Any], micro_step: float,
-                 step_timeout_s: float, init_timeout_s: float) -> None:
+                 step_timeout_s: float, init_timeout_s: float,
+                 ports: tuple[tuple[Port, ...], tuple[Port, ...]] | None = None) -> None:
+        """``ports``: (inputs, outputs) of the model this scenario makes (Participant.ports_for),
+        in place of the announced ones (its class's)."""
         self.inbox = inbox
         self.bus = inbox.bus
         self.name = announce.name
         self.instance = announce.instance
         self.inputs = tuple(Port(p.name, p.unit, p.size) for p in announce.inputs)
         self.outputs = tuple(Port(p.name, p.unit, p.size) for p in announce.outputs)
+        if ports is not None:
+            self.inputs, self.outputs = ports
         self.columns = tuple(announce.columns)
         self.sizes = (sum(p.size for p in self.inputs), sum(p.size for p in self.outputs), len(self.columns))
         self.micro_step = micro_step

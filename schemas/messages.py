@@ -132,6 +132,7 @@ class Stats(msgspec.Struct, forbid_unknown_fields=True):
     rejected: int
     compute_s: float  # in the model's step
     cpu_s: float = 0.0  # the whole process, every thread (Zenoh's included)
+    stepping_cpu_s: float = 0.0  # of which from the start message to the stop (no imports, no handshake)
     refused: int = 0  # messages and tokens the run's key did not open (strangers', replays)
     # the model's Participant.counters() over the accepted steps, e.g. chip_search_misses
     counters: dict[str, int] = {}

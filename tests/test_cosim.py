@@ -14,6 +14,7 @@ import pytest
 
 from cosim import algorithms, scenario, timeseries
 from cosim.cli import main
+from cosim.participant import Port
 from cosim.tools import monolithic
 from master_node import harness
 
@@ -137,7 +138,7 @@ def test_restore_then_repeat_is_bit_identical() -> None:
     sc = scenario.load(SHORT, ["cosim.macro_step_s=1e-4"])
     robot = harness.load_participant("robot", sc)
     wp = harness.load_participant("workpiece", sc)
-    master = algorithms.make(robot, wp, algorithms.CouplingConfig.from_scenario(sc))
+    master = algorithms.make([robot, wp], algorithms.CouplingConfig.from_scenario(sc))
     master.initialize()
     for _ in range(1400):  # into the cut (entry near 0.13 s)
         master.advance()
@@ -160,9 +161,15 @@ def test_port_mismatch_is_refused() -> None:
     sc = scenario.load(SHORT)
     robot = harness.load_participant("robot", sc)
     wp = harness.load_participant("workpiece", sc)
-    wp.inputs = wp.inputs[:1]
-    with pytest.raises(algorithms.CouplingError, match="robot outputs .* do not match workpiece inputs"):
-        algorithms.make(robot, wp, algorithms.CouplingConfig.from_scenario(sc))
+    cfg = algorithms.CouplingConfig.from_scenario(sc)
+    wp.inputs = (Port("position", "mm", 3), wp.inputs[1])
+    with pytest.raises(algorithms.CouplingError, match=r"robot.position -> workpiece.position: robot.position is "
+                                                       r"3 x m, workpiece.position expects 3 x mm"):
+        algorithms.make([robot, wp], cfg)
+    wp.inputs = (Port("place", "m", 3), wp.inputs[1])
+    with pytest.raises(algorithms.CouplingError, match=r"workpiece.place: no other participant has an output of that "
+                                                       r"name; declare the participants' \[\[connections\]\]"):
+        algorithms.make([robot, wp], cfg)
 
 
 @pytest.mark.parametrize(("args", "needle"), [

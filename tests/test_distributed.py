@@ -227,7 +227,7 @@ def test_handshake_refuses_a_bad_announcement(problem: str, procs: Procs, tmp_pa
         bus.close()
     err = procs.log("master").strip().splitlines()[-1]
     assert err.startswith("error: ")
-    assert ("schema_version" in err) if problem == "schema" else ("ports do not match" in err and "'mm'" in err)
+    assert ("schema_version" in err) if problem == "schema" else ("ports do not fit" in err and "position[3] mm" in err)
 
 
 def test_ctrl_c_on_launch_stops_all_three_processes(tmp_path: Path) -> None:

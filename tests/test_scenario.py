@@ -376,7 +376,7 @@ def test_shipped_scenarios_load(path: Path) -> None:
     assert sc.source == str(path)
     assert sc.text == path.read_text(encoding="utf-8")
     assert sc.overrides == []
-    assert set(sc.data) == set(scenario.SPEC)
+    assert set(sc.data) == set(scenario.SPEC) | {scenario.CONNECTIONS}
     for section, fields in scenario.SPEC.items():
         assert set(sc[section]) == set(fields), section
     assert sc.micro_step == 1e-5

@@ -14,6 +14,7 @@ from workpiece_node.model import S_VT, S_XT, S_XW, WorkpieceParams, coupling_for
 
 class WorkpieceParticipant(Participant):
     name = "workpiece"
+    work_sign = -1.0  # the robot's side of their interface counts +
     inputs = (Port("position", "m", 3), Port("velocity", "m/s", 3))
     outputs = (Port("force", "N", 3),)
     columns = ("q7_m", "q8_m", "q9_m", "tip_x_m", "tip_y_m", "tip_z_m", "fcut_x_N", "fcut_y_N", "fcut_z_N",

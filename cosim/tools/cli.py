@@ -34,8 +34,17 @@ class RunFailedError(Exception):
     written): printed as one line, exit code 1."""
 
 
+def _known_participants(sc: Scenario) -> None:
+    from master_node.harness import unknown_participants
+
+    if (problem := unknown_participants(sc)) is not None:
+        raise UserError(problem)
+
+
 def _scenario(args: argparse.Namespace) -> Scenario:
-    return load(args.scenario, args.set)
+    sc = load(args.scenario, args.set)
+    _known_participants(sc)
+    return sc
 
 
 def _check_fmu(sc: Scenario) -> None:
@@ -265,6 +274,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                                                        ("extrapolation", args.extrapolation),
                                                        ("acceleration", args.acceleration)) if value is not None]
     sc = load(args.scenario, args.set + extra)
+    _known_participants(sc)
     _check_fmu(sc)
     from cosim import interrupts
     from master_node import harness
@@ -386,6 +396,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     from cosim import auth, interrupts
     from cosim.transport import check_run_id, free_port
+    from master_node.harness import node_module
 
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
     _check_fmu(sc)
@@ -442,10 +453,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     try:
         procs["master"] = spawn(master_cmd)
         wired = [endpoint]
-        for role in ("robot", "workpiece"):
+        for role in sc.participants:
             own = f"tcp/127.0.0.1:{free_port()}"
             with open(logs / f"{role}.log", "wb") as log_file:
-                procs[role] = spawn([sys.executable, "-m", f"{role}_node", "--run", run, "--listen", own,
+                procs[role] = spawn([sys.executable, "-m", node_module(role), "--run", run, "--listen", own,
                                      *(x for ep in wired for x in ("--connect", ep))],
                                     stdout=log_file, stderr=subprocess.STDOUT)
             wired.append(own)
@@ -473,7 +484,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         print(f"launch: the master was killed by {signal.Signals(-code).name}; `cosim recover {out}` says what "
               f"it left", file=sys.stderr)
         code = 128 - code
-    for role in ("robot", "workpiece"):
+    for role in sc.participants:
         rc = procs[role].returncode if role in procs else None
         if rc not in (0, None) and code == 0:
             code = 1
@@ -783,7 +794,8 @@ def _view_from_bus(args: argparse.Namespace, run: str, view: Any) -> None:
         view.close()
 
 
-PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "workpiece": "workpiece_node"}
+PROCESS_COMMANDS = {"master": "master_node.process", "robot": "robot_node", "workpiece": "workpiece_node",
+                    "fixture": "fixture_node"}
 
 
 FMU_COMMAND = "fmu"  # cosim fmu FILE.fmu [--role R] + a participant process's options
@@ -828,16 +840,13 @@ def _run_process(name: str, argv: list[str]) -> int:
         from master_node.process import main as master_main
 
         return master_main(argv)
+    from cosim.fmu import factory
     from cosim.node import main as node_main
+    from master_node.harness import participant_class
 
-    if name == "robot":
-        from cosim.fmu import factory
-        from robot_node.participant import RobotParticipant
-
-        return node_main(argv, "robot", RobotParticipant, factory(RobotParticipant))
-    from workpiece_node.participant import WorkpieceParticipant
-
-    return node_main(argv, "workpiece", WorkpieceParticipant, WorkpieceParticipant.from_scenario)
+    cls = participant_class(name)
+    # the scenario's section may name an FMU in the native model's place (cosim.fmu)
+    return node_main(argv, name, cls, factory(cls))
 
 
 def build_parser() -> argparse.ArgumentParser:
