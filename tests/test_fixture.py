@@ -279,6 +279,9 @@ def test_mounted_ports_and_the_scenario_defaults() -> None:
         ("position", "m", 3), ("velocity", "m/s", 3), ("mount_position", "m", 3), ("mount_velocity", "m/s", 3)]
     assert [(p.name, p.unit, p.size) for p in mounted.outputs] == [("force", "N", 3), ("mount_force", "N", 3)]
     assert WorkpieceParticipant.inputs == ground.inputs  # the class keeps the ground mount's ports
+    # what a master expects of each before the model exists (Participant.ports_for)
+    assert WorkpieceParticipant.ports_for(sc) == (ground.inputs, ground.outputs)
+    assert WorkpieceParticipant.ports_for(_mounted()) == (mounted.inputs, mounted.outputs)
     fx = FixtureParticipant.from_scenario(sc)
     k = np.array([30000.0, 30000.0, 150000.0]) * 1e3
     np.testing.assert_allclose(fx.params.damping, 2 * 0.05 * np.sqrt(k * 100.0), rtol=1e-15)

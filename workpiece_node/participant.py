@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from cosim.participant import Participant, Port
-from cosim.scenario import Scenario
+from cosim.scenario import Scenario, Sections
 from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, Cutter
 from workpiece_node.model import (
     S_VT,
@@ -27,6 +27,7 @@ MOUNT_OUTPUTS = (Port("mount_force", "N", 3),)
 
 class WorkpieceParticipant(Participant):
     name = "workpiece"
+    work_sign = -1.0  # the robot's side of their interface counts + (and the fixture's of theirs)
     inputs: tuple[Port, ...] = (Port("position", "m", 3), Port("velocity", "m/s", 3))
     outputs: tuple[Port, ...] = (Port("force", "N", 3),)
     columns = ("q7_m", "q8_m", "q9_m", "tip_x_m", "tip_y_m", "tip_z_m", "fcut_x_N", "fcut_y_N", "fcut_z_N",
@@ -36,7 +37,7 @@ class WorkpieceParticipant(Participant):
                  mounted: bool = False) -> None:
         self.params = params
         self.mounted = mounted
-        if mounted:  # the ports of this instance; the class's are the ground mount's
+        if mounted:  # the ports of this instance (ports_for); the class's are the ground mount's
             self.inputs = WorkpieceParticipant.inputs + MOUNT_INPUTS
             self.outputs = WorkpieceParticipant.outputs + MOUNT_OUTPUTS
         self.cutter = cutter
@@ -53,6 +54,12 @@ class WorkpieceParticipant(Participant):
         self._coeffs: np.ndarray | None = None
         self._args: tuple = ()
         self._saved: tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None = None
+
+    @classmethod
+    def ports_for(cls, sc: Sections) -> tuple[tuple[Port, ...], tuple[Port, ...]]:
+        if sc["workpiece"]["mount"] == "fixture":
+            return cls.inputs + MOUNT_INPUTS, cls.outputs + MOUNT_OUTPUTS
+        return cls.inputs, cls.outputs
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> WorkpieceParticipant:
