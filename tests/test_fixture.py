@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -24,12 +25,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim import scenario
+from cosim import scenario, timeseries
 from cosim.cli import main
 from cosim.participant import port_size
 from cosim.tools import monolithic
 from fixture_node.model import FixtureParams
 from fixture_node.participant import FixtureParticipant
+from master_node import harness
 from robot_node.participant import RobotParticipant
 from workpiece_node.model import S_XT, S_XW
 from workpiece_node.participant import WorkpieceParticipant
@@ -379,3 +381,49 @@ def test_compare_weighs_the_fixture_only_under_a_mounted_workpiece(tmp_path: Pat
     code, err = cli("compare", mono("a", fixture), mono("b", fixture, "fixture.mass_kg=50.0"))
     assert code == 2 and "fixture.mass_kg" in err and err.count("\n") == 1, err
     assert cli("compare", mono("c", PAPER), mono("d", PAPER, "fixture.mass_kg=50.0"))[0] == 0
+
+
+# --- the three-participant scenario through the framework --------------------------------------------
+
+PAPER_FIXTURE = ROOT / "scenarios" / "paper_fixture.toml"
+IN_THE_CUT = ["trajectory.start_x_mm=20.0", "trajectory.ramp_time_s=0.01", "scenario.duration_s=0.05"]
+
+
+def test_paper_fixture_runs_as_four_processes_bit_identical_to_in_process(tmp_path: Path) -> None:
+    """`cosim launch` (master, robot, fixture and workpiece processes) against the same algorithm
+    in one process: the same bits, every column and every iteration record."""
+    sets = [*IN_THE_CUT, "cosim.macro_step_s=1e-4"]
+    out = tmp_path / "launch"
+    cmd = [sys.executable, "-m", "cosim.cli", "launch", str(PAPER_FIXTURE), "--out", str(out), "--quiet"]
+    proc = subprocess.run(cmd + [a for kv in sets for a in ("--set", kv)], capture_output=True, text=True,
+                          timeout=240, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    harness.run(scenario.load(PAPER_FIXTURE, sets), tmp_path / "inproc")
+    for name in ("timeseries.npy", "iterations.npy"):
+        a, b = np.load(out / name), np.load(tmp_path / "inproc" / name)
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        for col in a.dtype.names or ():
+            assert np.array_equal(a[col], b[col]), (name, col)
+    ts = np.load(out / "timeseries.npy")
+    assert np.abs(ts["fcut_x_N"]).max() > 20.0 and np.abs(ts["fixture_x_m"]).max() > 1e-7  # a cut, a moving fixture
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["kind"] == "cosim-distributed"
+    assert sorted(summary["participants"]) == ["fixture", "robot", "workpiece"]
+
+
+def test_paper_fixture_converged_cosimulation_is_its_monolithic_reference(tmp_path: Path) -> None:
+    """Iterative at h = micro step with tight tolerances: robot, workpiece and fixture as three
+    participants solve the discrete equations `cosim mono` solves in one loop."""
+    sets = [*IN_THE_CUT, "cosim.rel_tol=1e-13", "cosim.abs_tol_force_N=1e-9", "cosim.abs_tol_position_m=1e-15",
+            "cosim.abs_tol_velocity_m_s=1e-12"]
+    sc = scenario.load(PAPER_FIXTURE, sets)
+    result = harness.run(sc, tmp_path / "cosim")
+    monolithic.run(sc, tmp_path / "mono")
+    cs, mono = timeseries.read(tmp_path / "cosim"), timeseries.read(tmp_path / "mono")
+    assert len(cs) == len(mono) == 5001
+    worst = max(float(np.abs(cs[q] - mono[q]).max()) for q in timeseries.DOFS)
+    print("largest dof difference [m]", worst, "mean iterations", result.mean_iterations, "energy residual [J]",
+          result.energy_residual_J)
+    assert worst <= 1e-12
+    assert result.not_converged == 0 and abs(result.energy_residual_J) < 1e-10
+    assert np.abs(mono["q7_m"]).max() > 1e-7

@@ -156,16 +156,34 @@ def compare(run_a: str | Path, run_b: str | Path) -> dict[str, Any]:
     return result
 
 
+def step_energy_residual(its: np.ndarray) -> np.ndarray:
+    """Per macro step, the signed sum of every participant's interface work (``work_<name>_J``
+    under its class's ``Participant.work_sign``: robot - workpiece for the paper's pair, robot +
+    fixture - workpiece on a fixture; a participant that is none of the known models counts +,
+    the interface's default)."""
+    from cosim.participant import Participant
+    from master_node import harness
+
+    total = np.zeros(len(its))
+    for name in its.dtype.names or ():
+        if name.startswith("work_") and name.endswith("_J"):
+            role = name[len("work_"):-len("_J")]
+            cls = harness.participant_class(role) if role in harness.PARTICIPANTS else Participant
+            column = np.asarray(its[name])
+            total = total + column if cls.work_sign > 0 else total - column
+    return total
+
+
 def energy_residual_abs(run_dir: Path) -> float | None:
-    """Sum over the macro steps of |work on the robot - work as the workpiece saw it| (the signed
-    total cancels between steps); None without the run's iterations.npy (mono, a recording)."""
+    """Sum over the macro steps of |the interface work's signed sum over the participants| (the
+    signed total cancels between steps); None without the run's iterations.npy (mono, a recording)."""
     try:
         its = np.load(run_dir / "iterations.npy", mmap_mode="r") if run_dir.is_dir() else None
     except (OSError, ValueError):
         return None
     if its is None or "work_robot_J" not in (its.dtype.names or ()):
         return None
-    return float(np.abs(np.asarray(its["work_robot_J"]) - np.asarray(its["work_workpiece_J"])).sum())
+    return float(np.abs(step_energy_residual(its)).sum())
 
 
 def split(run: str | Path, reference: str | Path, converged: str | Path) -> dict[str, Any]:

@@ -87,13 +87,14 @@ def _killed_summary(run_dir: Path, old: dict[str, Any], steps: int, rows: int) -
     except Exception:  # noqa: BLE001 (no usable scenario: the counts alone are said)
         sc = None
     if sc is not None and kind != "monolithic" and (run_dir / ITERATIONS).exists():
+        from cosim.tools.metrics import step_energy_residual
         from master_node import harness
 
         its = np.load(run_dir / ITERATIONS, mmap_mode="r")
         n = len(its)
         result = harness.RunResult(n, 0.0, float(its["iterations"].mean()) if n else 0.0,
                                    int(its["iterations"].max()) if n else 0, int((its["converged"] == 0).sum()),
-                                   float((its["work_robot_J"] - its["work_workpiece_J"]).sum()),
+                                   float(step_energy_residual(its).sum()),
                                    {str(k): v for k, v in (old.get("counters") or {}).items() if v is not None})
         summary.update(harness.summary(sc, result, kind))
         summary.pop("wall_time_s", None)  # unknown: the process left no word
