@@ -289,8 +289,11 @@ def test_mounted_ports_and_the_scenario_defaults() -> None:
     np.testing.assert_allclose(fx.params.damping, 2 * 0.05 * np.sqrt(k * 100.0), rtol=1e-15)
     paper_fixture = scenario.load(ROOT / "scenarios" / "paper_fixture.toml")
     assert paper_fixture["workpiece"]["mount"] == "fixture"
-    assert {s: v for s, v in paper_fixture.data.items() if s not in ("scenario", "workpiece", "fixture")} == \
-        {s: v for s, v in sc.data.items() if s not in ("scenario", "workpiece", "fixture")}
+    own = ("scenario", "workpiece", "fixture", "cosim", "connections")  # the rest is the paper's
+    assert {s: v for s, v in paper_fixture.data.items() if s not in own} == \
+        {s: v for s, v in sc.data.items() if s not in own}
+    assert {**paper_fixture["cosim"], "participants": sc["cosim"]["participants"]} == sc["cosim"]
+    assert paper_fixture.participants == ["robot", "fixture", "workpiece"]
     with pytest.raises(scenario.ScenarioError, match=r"workpiece.mount = 'table': expected one of 'ground', 'fixture'"):
         scenario.load(PAPER, ["workpiece.mount=table"])
     with pytest.raises(scenario.ScenarioError, match=r"fixture.stiffness_N_mm\[1\] = -1"):
