@@ -169,6 +169,10 @@ class Master:
         self.n_ports = sum(len(p.outputs) for p in self.order)
         self.offsets = dict(zip([p.name for p in self.order],
                                 np.cumsum([0] + [len(p.outputs) for p in self.order[:-1]]).tolist(), strict=True))
+        # (participant, name, the one source that feeds all its inputs in order or None), declared
+        # and stepping order: the paper's pair takes the short way, no assembly of inputs
+        self._plan = [(p, p.name, self.wiring.whole[p.name]) for p in self.participants]
+        self._order_plan = [(p, p.name, self.wiring.whole[p.name]) for p in self.order]
         self.not_converged = 0
         # what a non-iterative step reports: one pass, nothing measured (read-only)
         self._single = StepStats(1, np.zeros(self.n_ports), True)
@@ -233,16 +237,12 @@ def _stack(parts: list[np.ndarray]) -> np.ndarray:
 class Jacobi(Master):
     def advance(self) -> StepStats:
         n = self.cfg.n_micro
-        made: dict[str, np.ndarray] = {}
-
-        def of(source: str) -> np.ndarray:
-            if source not in made:
-                made[source] = self._extrapolated(source)
-            return made[source]
-
-        coeffs = [self.wiring.inputs(p.name, of) for p in self.participants]
+        made = {s: self._extrapolated(s) for s in self.wiring.feeding}
+        coeffs = [made[whole] if whole is not None else self.wiring.inputs(name, made.__getitem__)
+                  for _, name, whole in self._plan]
+        step = self.step
         for p, c in zip(self.participants, coeffs, strict=True):
-            p.begin_step(self.step, n, c)
+            p.begin_step(step, n, c)
         self._accept({p.name: p.end_step() for p in self.participants})
         return self._single
 
@@ -257,8 +257,8 @@ class GaussSeidel(Master):
                 return interpolation_coeffs(self.history[source][0], fresh[source])
             return self._extrapolated(source)
 
-        for p in self.order:
-            fresh[p.name] = p.step(self.step, n, self.wiring.inputs(p.name, of))
+        for p, name, whole in self._order_plan:
+            fresh[name] = p.step(self.step, n, of(whole) if whole is not None else self.wiring.inputs(name, of))
         self._accept(fresh)
         return self._single
 
@@ -278,6 +278,10 @@ class Iterative(Master):
         self.acc = acceleration.make(cfg.acceleration, scale, cfg.relaxation, cfg.iqn_reuse)
         bounds = np.cumsum([0] + [port_size(p.outputs) for p in self.lagged]).tolist()
         self._slices = {p.name: slice(a, b) for p, a, b in zip(self.lagged, bounds[:-1], bounds[1:], strict=True)}
+        # the convergence test per participant in the order: against the prediction (its slice of
+        # x) if its outputs are predicted, else against the previous iteration's
+        self._checks = [(p.name, self.offsets[p.name], self._slices.get(p.name), self.tolerance[p.name],
+                         self._port_starts[p.name]) for p in self.order]
 
     def _part(self, x: np.ndarray, name: str) -> np.ndarray:
         return x if len(self.lagged) == 1 else x[self._slices[name]]
@@ -303,19 +307,31 @@ class Iterative(Master):
         residual = np.full(self.n_ports, np.inf)
         converged = False
         k = 0
+        single = len(lagged) == 1
+        rel = cfg.rel_tol
+        inputs = self.wiring.inputs
+        step = self.step
         while True:
             fresh = {}
-            for p in order:
-                fresh[p.name] = p.step(self.step, n, self.wiring.inputs(p.name, of))
+            for p, name, whole in self._order_plan:
+                if whole is None:
+                    c = inputs(name, of)
+                elif whole in fresh:
+                    c = interpolation_coeffs(start[whole], fresh[whole])
+                else:
+                    c = predicted[whole]
+                fresh[name] = p.step(step, n, c)
             k += 1
             residual = np.zeros(self.n_ports)  # per output port, in the order: kept in the step's stats
             worst = -math.inf
-            for p in order:
-                y = fresh[p.name]
-                if p.name in self._slices:
-                    worst = worse(self._residual(residual, self.offsets[p.name], p, y, self._part(x, p.name)), worst)
+            for name, offset, part, tol, starts in self._checks:  # Master._residual, unrolled
+                if part is not None:
+                    ref = x if single else x[part]
                 elif previous is not None:
-                    worst = worse(self._residual(residual, self.offsets[p.name], p, y, previous[p.name]), worst)
+                    ref = previous[name]
+                else:
+                    continue
+                worst = worse(float(port_residuals(residual, offset, fresh[name], ref, tol, rel, starts)), worst)
             if worst <= 1.0:
                 converged = True
                 break
