@@ -2,8 +2,8 @@
 
 A scenario is read once, checked against ``SPEC`` and the cross-field rules below, and kept as a
 plain nested dict of validated values in the file's units. Models convert their own sections to
-SI (``robot_node.model``, ``workpiece_node.model``), so the scenario file stays readable by people
-and the models stay free of file handling.
+SI (``robot_node.model``, ``workpiece_node.model``, ``fixture_node.model``), so the scenario file
+stays readable by people and the models stay free of file handling.
 
 Every violation raises :class:`ScenarioError` with one line naming the key, the value and what was
 expected; the CLI turns it into exit code 2.
