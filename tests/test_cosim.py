@@ -34,14 +34,15 @@ def short_mono(tmp_path_factory: pytest.TempPathFactory) -> np.ndarray:
 
 
 def test_converged_iterative_equals_monolithic_over_the_paper_run(tmp_path: Path) -> None:
-    """Iterative scheme, h = micro step, tight tolerances: the whole 5 s paper run within 1e-9 m
-    of the monolithic reference on every dof (both solve the same discrete coupled step)."""
-    sc = scenario.load(PAPER, ["cosim.scheme=iterative", "cosim.macro_step_s=1e-5", *TIGHT])
+    """Iterative scheme, h = micro step, tight tolerances: the paper run through its entry into the
+    block (0.51 s) and 1.5 s of the cut within 1e-9 m of the monolithic reference on every dof (both
+    solve the same discrete coupled step). 2 s of the 5: the default suite's time budget."""
+    sc = scenario.load(PAPER, ["cosim.scheme=iterative", "cosim.macro_step_s=1e-5", "scenario.duration_s=2", *TIGHT])
     monolithic.run(sc, tmp_path / "mono")
     result = harness.run(sc, tmp_path / "cosim")
     mono = timeseries.read(tmp_path / "mono")
     cs = timeseries.read(tmp_path / "cosim")
-    assert len(cs) == len(mono) == 500001
+    assert len(cs) == len(mono) == 200001
     worst = max(float(np.abs(cs[q] - mono[q]).max()) for q in timeseries.DOFS)
     assert worst <= 1e-9, f"largest dof difference {worst:.3e} m"
     assert result.not_converged == 0

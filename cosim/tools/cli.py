@@ -805,14 +805,14 @@ def _serve_fmu(argv: list[str]) -> int:
     """``cosim fmu FILE.fmu --run R``: an FMU served as a participant process in a role."""
     from cosim.fmu import FmuError, FmuParticipant, describe, match
     from cosim.node import main as node_main
-    from robot_node.participant import RobotParticipant
-    from workpiece_node.participant import WorkpieceParticipant
+    from master_node.harness import PARTICIPANTS, participant_class
 
-    roles: dict[str, Any] = {"robot": RobotParticipant, "workpiece": WorkpieceParticipant}
+    roles: dict[str, Any] = {r: participant_class(r) for r in PARTICIPANTS}
     ap = _Parser(prog="cosim fmu", add_help=False, description="An FMI 2.0 co-simulation FMU as a participant "
                  "process (docs/fmu.md); the other options are a participant process's (--run, --connect, ...)")
     ap.add_argument("file", help="the FMU")
-    ap.add_argument("--role", default="robot", choices=tuple(roles), help="the role it takes (default robot)")
+    ap.add_argument("--role", default="robot", choices=tuple(roles), help="the participant whose place it takes "
+                    "(default robot)")
     if argv in (["--help"], ["-h"]):
         ap.print_help()
         return 0
@@ -990,7 +990,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",
                        add_help=False)
     sub.add_parser(FMU_COMMAND, help="an FMI 2.0 co-simulation FMU as a participant process: cosim fmu FILE.fmu --run R "
-                   "[--role robot|workpiece] [--connect EP ...] (docs/fmu.md)", add_help=False)
+                   "[--role NAME] [--connect EP ...] (docs/fmu.md)", add_help=False)
     return p
 
 
