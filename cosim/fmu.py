@@ -1,10 +1,10 @@
-"""FMI 2.0 co-simulation FMUs as participants, through fmpy (the ``fmu`` extra).
+"""FMI 2.0 and 3.0 co-simulation FMUs as participants, through fmpy (the ``fmu`` extra).
 
-An FMU takes the place of a role (today ``robot`` or ``workpiece``): it has that role's name,
+An FMU takes the place of a role (any registered participant: robot, workpiece, fixture): it has that role's name,
 ports and time-series columns, so the master, the node and the records cannot tell it from the
 native model. What the FMU's model description must say (docs/fmu.md):
 
-- **ports**: its variables of causality ``input`` / ``output`` (type Real), but for the outputs
+- **ports**: its variables of causality ``input`` / ``output`` (type Real, FMI 3.0: Float64), but for the outputs
   that fill a column or give the interface work (below). A vector port is one
   scalar per component named ``name[1]``, ``name[2]``, ... (FMI's structured naming, 1-based,
   no gaps); a name without an index is a port of size 1. Every component carries the port's unit
@@ -29,8 +29,9 @@ is undone by the next with the same slope); so the positions differ by about
 in tests/test_fmu.py). With a held (order 0) polynomial the FMU sees exactly what a native
 model sees. ``canInterpolateInputs`` (input derivatives) is not used yet.
 
-Save/restore (the iterative schemes) go through ``fmi2GetFMUstate``/``fmi2SetFMUstate`` when the
-FMU declares ``canGetAndSetFMUstate``; an FMU that does not is refused, in one line, for an
+Save/restore (the iterative schemes) go through ``fmi2GetFMUstate``/``fmi2SetFMUstate``
+(``fmi3GetFMUState``/``fmi3SetFMUState``) when the FMU declares ``canGetAndSetFMUstate``
+(``canGetAndSetFMUState``); an FMU that does not is refused, in one line, for an
 iterative scheme. Without it, a restore to t = 0 (a node's warm-up step) re-instantiates the FMU.
 
 Every problem found before the run (a file that does not load, no co-simulation interface, ports
@@ -58,6 +59,8 @@ from cosim.scenario import Scenario, ScenarioError
 
 ITERATIVE = ("iterative", "parallel-iterative")  # the schemes that restore states
 WORK = "interface_work_J"
+REAL = ("Real", "Float64")  # FMI 2.0, 3.0
+INTEGER = ("Integer", "Int8", "UInt8", "Int16", "UInt16", "Int32", "UInt32", "Int64", "UInt64")
 _INDEXED = re.compile(r"^(.*)\[(\d+)\]$")
 
 
@@ -77,6 +80,7 @@ class Description:
     outputs: dict[str, tuple[Port, list[int]]]
     variables: dict[str, Any]  # name -> fmpy ModelVariable
     can_save: bool
+    fmi: int = 2  # the FMI major version, 2 or 3
 
 
 def describe(path: str | Path) -> Description:
@@ -95,14 +99,14 @@ def describe(path: str | Path) -> Description:
         md = read_model_description(str(p))
     except Exception as exc:  # noqa: BLE001 (fmpy raises many kinds: a missing or invalid modelDescription.xml)
         raise FmuError(f"{path}: not an FMU ({_first_line(exc)})") from None
-    if not md.fmiVersion.startswith("2."):
-        raise FmuError(f"{path}: FMI {md.fmiVersion}: expected an FMI 2.0 FMU")
+    if not md.fmiVersion.startswith(("2.", "3.")):
+        raise FmuError(f"{path}: FMI {md.fmiVersion}: expected an FMI 2.0 or 3.0 FMU")
     if md.coSimulation is None:
-        raise FmuError(f"{path}: no co-simulation interface (a model-exchange FMU): expected an FMI 2.0 "
-                       f"co-simulation FMU")
+        raise FmuError(f"{path}: no co-simulation interface (a model-exchange FMU): expected an FMI "
+                       f"{md.fmiVersion} co-simulation FMU")
     return Description(str(p), md.coSimulation.modelIdentifier, md.guid, _ports(path, md, "input"),
                        _ports(path, md, "output"), {v.name: v for v in md.modelVariables},
-                       bool(md.coSimulation.canGetAndSetFMUstate))
+                       bool(md.coSimulation.canGetAndSetFMUstate), int(md.fmiVersion[0]))
 
 
 def _first_line(exc: BaseException) -> str:
@@ -123,8 +127,9 @@ def _ports(path: str | Path, md: Any, causality: str) -> dict[str, tuple[Port, l
             continue
         m = _INDEXED.match(v.name)
         base, index = (m.group(1), int(m.group(2))) if m else (v.name, 0)
-        if v.type != "Real":
-            raise FmuError(f"{path}: {causality} {v.name} is of type {v.type}: expected Real")
+        if v.type not in REAL:
+            want = "Real" if md.fmiVersion.startswith("2.") else "Float64"
+            raise FmuError(f"{path}: {causality} {v.name} is of type {v.type}: expected {want}")
         groups.setdefault(base, []).append((index, v))
     ports: dict[str, tuple[Port, list[int]]] = {}
     for base, items in groups.items():
@@ -191,11 +196,12 @@ def _parameters(desc: Description, sc: Scenario) -> list[tuple[Any, Any]]:
                 raise FmuError(f"{desc.path}: parameter {name}: scenario key {key} = {value!r} has no component {index}")
             value = value[index - 1]
         number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        fits = {"Real": number, "Integer": number and isinstance(value, int), "Boolean": isinstance(value, bool),
-                "String": isinstance(value, str)}.get(v.type, False)
+        fits = (number if v.type in REAL else number and isinstance(value, int) if v.type in INTEGER else
+                isinstance(value, bool) if v.type == "Boolean" else isinstance(value, str) if v.type == "String" else
+                False)
         if not fits:
             raise FmuError(f"{desc.path}: parameter {name} of type {v.type} cannot take the scenario's {key} = {value!r}")
-        out.append((v, float(value) if v.type == "Real" else value))
+        out.append((v, float(value) if v.type in REAL else value))
     return out
 
 
@@ -245,39 +251,64 @@ class FmuParticipant(Participant):
             raise FmuError(f"{path}: cannot instantiate ({_first_line(exc)})") from None
 
     def _instantiate(self) -> None:
-        from fmpy.fmi2 import FMU2Slave
+        kw = {"guid": self.desc.guid, "unzipDirectory": self._dir, "modelIdentifier": self.desc.model_identifier,
+              "instanceName": self.name}
+        if self.desc.fmi == 2:
+            from fmpy.fmi2 import FMU2Slave
 
-        fmu = FMU2Slave(guid=self.desc.guid, unzipDirectory=self._dir, modelIdentifier=self.desc.model_identifier,
-                        instanceName=self.name)
-        fmu.instantiate()
-        self._fmu = fmu
-        fmu.setupExperiment(startTime=0.0)
-        setters: dict[str, Callable[[list[int], list[Any]], None]] = {
-            "Real": fmu.setReal, "Integer": fmu.setInteger, "Boolean": fmu.setBoolean, "String": fmu.setString}
+            fmu: Any = FMU2Slave(**kw)
+            fmu.instantiate()
+            self._fmu = fmu
+            fmu.setupExperiment(startTime=0.0)
+            setters: dict[str, Callable[[list[int], list[Any]], None]] = {
+                "Real": fmu.setReal, "Integer": fmu.setInteger, "Boolean": fmu.setBoolean, "String": fmu.setString}
+            self._get, self._set = fmu.getReal, fmu.setReal
+            self._states = (fmu.getFMUstate, fmu.setFMUstate, fmu.freeFMUstate)
+        else:
+            from fmpy.fmi3 import FMU3Slave
+
+            fmu = FMU3Slave(**kw)
+            fmu.instantiate()
+            self._fmu = fmu
+            setters = {t: getattr(fmu, f"set{t}") for t in (*REAL[1:], "Float32", *INTEGER[1:], "Boolean", "String")
+                       if hasattr(fmu, f"set{t}")}
+            self._get, self._set = fmu.getFloat64, fmu.setFloat64
+            self._states = (fmu.getFMUState, fmu.setFMUState, fmu.freeFMUState)
         for v, value in self._params:
             setters[v.type]([v.valueReference], [value])
-        fmu.enterInitializationMode()
-        fmu.exitInitializationMode()
+        if self.desc.fmi == 2:
+            fmu.enterInitializationMode()
+        else:
+            fmu.enterInitializationMode(startTime=0.0)
+        fmu.exitInitializationMode()  # FMI 3.0: into step mode (no event mode asked for)
         self.step_index = 0
 
+    def _do_step(self, t: float, h: float) -> None:
+        if self.desc.fmi == 2:
+            self._fmu.doStep(currentCommunicationPoint=t, communicationStepSize=h)
+        else:  # the iterative schemes may set an earlier state again
+            self._fmu.doStep(currentCommunicationPoint=t, communicationStepSize=h,
+                             noSetFMUStatePriorToCurrentPoint=False)
+
     def _outputs(self) -> np.ndarray:
-        return np.array(self._fmu.getReal(self.out_refs), dtype=np.float64)
+        return np.array(self._get(self.out_refs), dtype=np.float64)
 
     def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
         if u0 is not None and self.in_refs:
-            self._fmu.setReal(self.in_refs, [float(x) for x in u0])
+            self._set(self.in_refs, [float(x) for x in u0])
         return self._outputs()
 
     def save(self) -> None:
         self._saved_step = self.step_index
         if self.desc.can_save:
+            get, _, free = self._states
             if self._state is not None:
-                self._fmu.freeFMUstate(self._state)
-            self._state = self._fmu.getFMUstate()
+                free(self._state)
+            self._state = get()
 
     def restore(self) -> None:
         if self.desc.can_save:
-            self._fmu.setFMUstate(self._state)
+            self._states[1](self._state)
         elif self._saved_step == 0:
             self._release()  # back to t = 0 the only way an FMU without states can: start it again
             self._instantiate()
@@ -294,12 +325,11 @@ class FmuParticipant(Participant):
             u = np.array(coeffs[0], dtype=np.float64)
             for i in range(1, coeffs.shape[0]):
                 u += coeffs[i] / (i + 1)
-            self._fmu.setReal(self.in_refs, u.tolist())
-        self._fmu.doStep(currentCommunicationPoint=step * self.micro_step,
-                         communicationStepSize=n_micro * self.micro_step)
+            self._set(self.in_refs, u.tolist())
+        self._do_step(step * self.micro_step, n_micro * self.micro_step)
         self.step_index = step + n_micro
         if self._work_ref:
-            self._work = float(self._fmu.getReal(self._work_ref)[0])
+            self._work = float(self._get(self._work_ref)[0])
 
     def end_step(self) -> np.ndarray:
         return self._outputs()
@@ -310,14 +340,14 @@ class FmuParticipant(Participant):
     def observe(self, out: np.ndarray) -> None:
         out[:] = np.nan
         if self._obs_refs:
-            out[self._obs_at] = self._fmu.getReal(self._obs_refs)
+            out[self._obs_at] = self._get(self._obs_refs)
 
     def _release(self) -> None:
         fmu, self._fmu = self._fmu, None
         if fmu is None:
             return
         if self._state is not None:
-            fmu.freeFMUstate(self._state)
+            self._states[2](self._state)
             self._state = None
         with contextlib.suppress(Exception):  # one that failed to initialise may refuse; it is freed all the same
             fmu.terminate()

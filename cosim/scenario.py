@@ -96,7 +96,7 @@ SPEC: dict[str, dict[str, Field]] = {
         "mass_kg": _f(0, 1e5, "kg", doc="robot point mass (half the tool mass is added to it)"),
         "stiffness_N_mm": _v3(*STIFFNESS, doc="Cartesian stiffness to the commanded base, x/y/z"),
         "damping_ratio": _ratio("modal damping ratio per axis"),
-        "fmu": Field("str", default="", doc="an FMI 2.0 co-simulation FMU in the native robot's place (docs/fmu.md); "
+        "fmu": Field("str", default="", doc="an FMI 2.0 or 3.0 co-simulation FMU in the native robot's place (docs/fmu.md); "
                      "a path relative to the scenario file (from --set: to the working directory); empty: the native "
                      "model"),
     },

@@ -1,5 +1,6 @@
 """Our robot model (robot_node/model.py) as an FMI 2.0 co-simulation FMU, built by the tests with
-``pythonfmu build -f tests/fmu_robot.py``: the same equations and the same Newmark micro step,
+``pythonfmu build -f tests/fmu_robot.py``, and as an FMI 3.0 one (``CosimRobot3``, with
+``pythonfmu3 build``, when pythonfmu3 is installed), one model for both: the same equations and the same Newmark micro step,
 integrated inside ``doStep`` with the force held constant over the communication step (an FMU
 without ``canInterpolateInputs``). The FMU imports robot_node and cosim from the Python it runs
 in (pythonfmu runs the slave in the host's interpreter); to ship it elsewhere, add them to the
@@ -16,6 +17,11 @@ from pathlib import Path
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 
+try:  # the FMI 3.0 build (tests/test_fmu.py skips it without)
+    from pythonfmu3 import Float64, Fmi3Causality, Fmi3Slave, Fmi3StepResult, Fmi3Variability, Int32
+except ImportError:  # pragma: no cover
+    Fmi3Slave = object  # CosimRobot3 stays importable, and unusable
+
 from cosim.scenario import Scenario
 from robot_node.model import RobotParams, base_motion, initial_state, robot_advance
 
@@ -28,12 +34,15 @@ UNITS = {"position": "m", "velocity": "m/s", "force": "N"}
 COLUMNS = ("q1_m", "q2_m", "q3_m", "q4_m", "q5_m", "q6_m", "vr_x_m_s", "vr_y_m_s", "vr_z_m_s")
 
 
-class CosimRobot(Fmi2Slave):
+class _Robot:
+    """The model behind both FMI versions; ``_declare`` registers its variables with the
+    version's variable classes and enumerations."""
+
     author = "cosim-milling tests"
     description = "robot point mass on a spring/damper to the commanded base (robot_node.model)"
+    step_result = True  # what do_step returns
 
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
+    def _declare(self, Real, Integer, Causality, Variability):  # noqa: N803 (the FMI versions' classes)
         self.par = {name: 1.0 for name in SCALARS} | {name: [0.1, 0.1, 0.1] for name in VECTORS}
         self.par["tool.flutes"] = 2
         self.force = np.zeros(3)
@@ -42,7 +51,7 @@ class CosimRobot(Fmi2Slave):
         self.step = 0
         self.params = None
         self.obs = [0.0] * len(COLUMNS)
-        tunable = {"causality": Fmi2Causality.parameter, "variability": Fmi2Variability.tunable}
+        tunable = {"causality": Causality.parameter, "variability": Variability.tunable}
         for name in SCALARS:
             self.register_variable(Real(name, getter=self._get(name), setter=self._set(name), **tunable))
         for name in VECTORS:
@@ -52,16 +61,16 @@ class CosimRobot(Fmi2Slave):
         self.register_variable(Integer("tool.flutes", getter=self._get("tool.flutes"),
                                        setter=self._set("tool.flutes"), **tunable))
         for i in range(3):
-            self.register_variable(Real(f"force[{i + 1}]", causality=Fmi2Causality.input,
+            self.register_variable(Real(f"force[{i + 1}]", causality=Causality.input,
                                         getter=lambda i=i: float(self.force[i]),
                                         setter=lambda v, i=i: self.force.__setitem__(i, v)))
         for port, row in (("position", 0), ("velocity", 1)):
             for i in range(3):
-                self.register_variable(Real(f"{port}[{i + 1}]", causality=Fmi2Causality.output,
+                self.register_variable(Real(f"{port}[{i + 1}]", causality=Causality.output,
                                             getter=lambda row=row, i=i: float(self.state[row, i])))
         for j, column in enumerate(COLUMNS):
-            self.register_variable(Real(column, causality=Fmi2Causality.local, getter=lambda j=j: self.obs[j]))
-        self.register_variable(Real("interface_work_J", causality=Fmi2Causality.output,  # an output, not a port
+            self.register_variable(Real(column, causality=Causality.local, getter=lambda j=j: self.obs[j]))
+        self.register_variable(Real("interface_work_J", causality=Causality.output,  # an output, not a port
                                     getter=lambda: float(self.work[0])))
 
     def _get(self, name, i=None):
@@ -94,7 +103,7 @@ class CosimRobot(Fmi2Slave):
                       self.force[None, :].copy(), self.work)
         self.step = step + n
         self._observe()
-        return True
+        return self.step_result
 
     def _observe(self):
         """The time-series columns at the current step (as RobotParticipant.observe)."""
@@ -115,19 +124,42 @@ class CosimRobot(Fmi2Slave):
         self._observe()
 
 
-def build(out: Path, *options: str, units: dict[str, str] = UNITS) -> Path:
-    """``pythonfmu build`` of this file into ``out`` (``options``: pythonfmu's, e.g.
-    ``--handle-state``), then the port units written into its model description (pythonfmu 0.7.0
-    has no unit attribute); returns the FMU's path. For the tests and bench/bench_fmu.py."""
+class CosimRobot(_Robot, Fmi2Slave):
+    def __init__(self, **kwargs):
+        Fmi2Slave.__init__(self, **kwargs)
+        self._declare(Real, Integer, Fmi2Causality, Fmi2Variability)
+
+
+class CosimRobot3(_Robot, Fmi3Slave):  # at column 0: pythonfmu3's runtime finds the class by a regex
+    def __init__(self, **kwargs):
+        Fmi3Slave.__init__(self, **kwargs)
+        self.step_result = Fmi3StepResult()
+        self.time = 0.0
+        # FMI 3.0 wants its one independent variable declared
+        self.register_variable(Float64("time", causality=Fmi3Causality.independent,
+                                       variability=Fmi3Variability.continuous))
+        self._declare(Float64, Int32, Fmi3Causality, Fmi3Variability)
+
+    def do_step(self, current_time, step_size):
+        self.time = current_time + step_size
+        return super().do_step(current_time, step_size)
+
+
+def build(out: Path, *options: str, units: dict[str, str] = UNITS, fmi: int = 2) -> Path:
+    """``pythonfmu build`` (``fmi=3``: ``pythonfmu3 build``) of this file into ``out``
+    (``options``: pythonfmu's, e.g. ``--handle-state``), then the port units written into its
+    model description (neither tool writes them from here); returns the FMU's path. For the tests
+    and bench/bench_fmu.py."""
     import subprocess
     import sys
     import zipfile
     from xml.etree import ElementTree
 
     out.mkdir(parents=True, exist_ok=True)
-    subprocess.run([sys.executable, "-m", "pythonfmu", "build", "-f", __file__, "-d", str(out), *options],
+    tool, name, element = ("pythonfmu", "CosimRobot", "Real") if fmi == 2 else ("pythonfmu3", "CosimRobot3", "Float64")
+    subprocess.run([sys.executable, "-m", tool, "build", "-f", __file__, "-d", str(out), *options],
                    check=True, capture_output=True, timeout=120)
-    fmu = out / "CosimRobot.fmu"
+    fmu = out / f"{name}.fmu"
     with zipfile.ZipFile(fmu) as z:
         members = {name: z.read(name) for name in z.namelist()}
     root = ElementTree.fromstring(members["modelDescription.xml"])
@@ -136,14 +168,15 @@ def build(out: Path, *options: str, units: dict[str, str] = UNITS) -> Path:
         ElementTree.SubElement(defs, "Unit", name=unit)
     cosim = root.find("CoSimulation")
     assert cosim is not None
-    root.insert(list(root).index(cosim) + 1, defs)  # where the FMI 2.0 schema wants it
-    for var in root.iter("ScalarVariable"):
+    root.insert(list(root).index(cosim) + 1, defs)  # where the FMI 2.0 and 3.0 schemas want it
+    variables = root.iter("ScalarVariable") if fmi == 2 else root.iter(element)
+    for var in variables:
         port = var.get("name", "").split("[")[0]
-        real = var.find("Real")
-        if port in units and real is not None:
-            real.set("unit", units[port])
+        typed = var.find(element) if fmi == 2 else var
+        if port in units and typed is not None:
+            typed.set("unit", units[port])
     members["modelDescription.xml"] = ElementTree.tostring(root, encoding="utf-8", xml_declaration=True)
     with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as z:
-        for name, data in members.items():
-            z.writestr(name, data)
+        for member, data in members.items():
+            z.writestr(member, data)
     return fmu

@@ -94,6 +94,22 @@ def test_restore_through_fmu_states_repeats_a_step_bit_for_bit(fmus: dict[str, P
         fmu.close()
 
 
+def test_an_fmi3_fmu_is_the_same_participant_as_its_fmi2_twin(fmus: dict[str, Path], tmp_path: Path) -> None:
+    """The same model built as FMI 3.0 (pythonfmu3; fmpy's FMU3Slave: getFloat64, fmi3DoStep,
+    fmi3GetFMUState) and as FMI 2.0: the same bits through the iterative scheme (states saved and
+    set again every step) and jacobi."""
+    pytest.importorskip("pythonfmu3")
+    fmi3 = build(tmp_path / "fmi3", "--handle-state", fmi=3)
+    assert b'fmiVersion="3.0"' in zipfile.ZipFile(fmi3).read("modelDescription.xml")
+    for scheme in ("iterative", "jacobi"):
+        two = _run(tmp_path, f"fmi2-{scheme}", f"cosim.scheme={scheme}", f"robot.fmu={fmus['robot']}")
+        three = _run(tmp_path, f"fmi3-{scheme}", f"cosim.scheme={scheme}", f"robot.fmu={fmi3}")
+        _same(two, three)
+        assert np.abs(three[0]["fcut_y_N"]).max() > 50.0  # into the cut
+        if scheme == "iterative":
+            assert three[1]["iterations"].max() >= 2  # states set again
+
+
 def test_fmu_robot_agrees_with_the_native_one_within_its_input_hold_error(fmus: dict[str, Path],
                                                                          tmp_path: Path) -> None:
     """Extrapolated (order 1) inputs: the native robot integrates a force linear over the step,

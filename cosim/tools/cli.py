@@ -808,7 +808,7 @@ def _serve_fmu(argv: list[str]) -> int:
     from master_node.harness import PARTICIPANTS, participant_class
 
     roles: dict[str, Any] = {r: participant_class(r) for r in PARTICIPANTS}
-    ap = _Parser(prog="cosim fmu", add_help=False, description="An FMI 2.0 co-simulation FMU as a participant "
+    ap = _Parser(prog="cosim fmu", add_help=False, description="An FMI 2.0 or 3.0 co-simulation FMU as a participant "
                  "process (docs/fmu.md); the other options are a participant process's (--run, --connect, ...)")
     ap.add_argument("file", help="the FMU")
     ap.add_argument("--role", default="robot", choices=tuple(roles), help="the participant whose place it takes "
@@ -989,8 +989,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name in PROCESS_COMMANDS:
         sub.add_parser(name, help=f"the {name} process (same as python -m {name}_node; --help for its options)",
                        add_help=False)
-    sub.add_parser(FMU_COMMAND, help="an FMI 2.0 co-simulation FMU as a participant process: cosim fmu FILE.fmu --run R "
-                   "[--role NAME] [--connect EP ...] (docs/fmu.md)", add_help=False)
+    sub.add_parser(FMU_COMMAND, help="an FMI 2.0 or 3.0 co-simulation FMU as a participant process: cosim fmu "
+                   "FILE.fmu --run R [--role NAME] [--connect EP ...] (docs/fmu.md)", add_help=False)
     return p
 
 
