@@ -409,6 +409,14 @@ def test_paper_fixture_runs_as_four_processes_bit_identical_to_in_process(tmp_pa
             assert np.array_equal(a[col], b[col]), (name, col)
     ts = np.load(out / "timeseries.npy")
     assert np.abs(ts["fcut_x_N"]).max() > 20.0 and np.abs(ts["fixture_x_m"]).max() > 1e-7  # a cut, a moving fixture
+    # the recording holds the same run: the series rebuilt from its records, the fixture's columns too
+    from cosim.tools.runlog import read_series
+
+    rebuilt, meta, _ = read_series(out / "run.mcap")
+    assert rebuilt.dtype.names == ts.dtype.names
+    for col in ts.dtype.names or ():
+        assert np.array_equal(rebuilt[col], ts[col]), col
+    assert meta["mean_iterations"] > 1.0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok" and summary["kind"] == "cosim-distributed"
     assert sorted(summary["participants"]) == ["fixture", "robot", "workpiece"]

@@ -26,9 +26,9 @@ import numpy as np
 from mcap.records import Metadata
 
 import schemas
-from cosim import __version__, codec, records
+from cosim import __version__, codec, records, timeseries
 from cosim.participant import Participant, port_size
-from cosim.timeseries import DTYPE, INDEX, NAMES
+from cosim.timeseries import INDEX, NAMES
 from cosim.tools.mcapscan import McapScan
 from cosim.tools.recording import McapLog, RecordingError, check_recording, open_scan, warn_damage
 from schemas.messages import Announce, Message, Ready, Stop
@@ -37,8 +37,8 @@ FILENAME = "run.mcap"
 BLOCK = 4096  # micro steps per results message: about 1 MB of JSON per participant
 
 
-def _idx(names: tuple[str, ...]) -> np.ndarray:
-    return np.array([INDEX[n] for n in names])
+def _idx(names: tuple[str, ...], index: dict[str, int] = INDEX) -> np.ndarray:
+    return np.array([index[n] for n in names], dtype=np.int64)
 
 
 _X_R = _idx(("q1_m", "q2_m", "q3_m"))
@@ -194,15 +194,16 @@ class _Table:
     """The rows of a time series being rebuilt, indexed by step (row = step + 1), grown as records
     of later steps come; per participant which steps it has and its work and iterations there."""
 
-    def __init__(self, capacity: int, names: tuple[str, ...]) -> None:
-        self.rows = np.zeros((capacity + 1, len(NAMES)))
+    def __init__(self, capacity: int, names: tuple[str, ...], width: int = len(NAMES)) -> None:
+        self.clock = names[0]  # whose records say the time
+        self.rows = np.zeros((capacity + 1, width))
         self.seen = {name: np.zeros(capacity, bool) for name in names}
         self.work = {name: np.zeros(capacity) for name in names}
         self.iterations = {name: np.zeros(capacity, np.int64) for name in names}
 
     def _grow(self, steps: int) -> None:
         cap = max(steps, len(self.rows) * 3 // 2)
-        rows = np.zeros((cap + 1, len(NAMES)))
+        rows = np.zeros((cap + 1, self.rows.shape[1]))
         rows[:len(self.rows)] = self.rows
         self.rows = rows
         for per in (self.seen, self.work, self.iterations):
@@ -219,7 +220,7 @@ class _Table:
         if steps[-1] + 1 > len(self.rows) - 1:
             self._grow(int(steps[-1]) + 1)
         self.rows[(steps + 1)[:, None], cols] = last["observe"]
-        if name == "robot":
+        if name == self.clock:
             self.rows[steps + 1, 0] = last["t"]
         self.seen[name][steps] = True
         self.work[name][steps] = last["work"]
@@ -236,7 +237,7 @@ def _expected_steps(scenario: dict[str, Any], monolithic: bool) -> int:
 
 
 def _fill(p: Path, run: str, scan: McapScan, expected: int, table: _Table, columns: dict[str, np.ndarray],
-          initial: dict[str, list[float]]) -> None:
+          initial: dict[str, list[float]], index: dict[str, int]) -> None:
     """The rows, announced columns and initial values from the recording's intact messages."""
     for _schema, channel, msg in scan.messages():
         parts = channel.topic.split("/")
@@ -260,7 +261,7 @@ def _fill(p: Path, run: str, scan: McapScan, expected: int, table: _Table, colum
                     table.add(name, columns[name], rec)
             elif kind == "announce":
                 ann = codec.decode("announce", msg.data, run)
-                columns.setdefault(name, _idx(tuple(ann.columns)))
+                columns.setdefault(name, _idx(tuple(ann.columns), index))
             elif kind == "ready":
                 initial.setdefault(name, codec.decode("ready", msg.data, run).observe)
         except (codec.DecodeError, records.RecordError, KeyError) as exc:
@@ -286,16 +287,23 @@ def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str,
     scenario = _json(p, meta, "scenario")
     monolithic = meta.get("cosim", {}).get("kind") == "monolithic"
     expected = _expected_steps(scenario, monolithic)
-    names = ("robot", "workpiece")
-    table = _Table(expected, names)
+    from master_node import harness
+
+    declared = scenario.get("cosim", {}).get("participants") if not monolithic else None
+    names = tuple(declared) if isinstance(declared, list) and declared else ("robot", "workpiece")
+    known = [n for n in names if n in harness.PARTICIPANTS]
+    dtype = timeseries.dtype_with([c for n in known for c in harness.participant_class(n).columns])
+    index = {name: i for i, name in enumerate(dtype.names or ())}
+    table = _Table(expected, names, len(index))
     columns: dict[str, np.ndarray] = {}
     initial: dict[str, list[float]] = {}
     with open_scan(p) as scan:
-        _fill(p, run, scan, expected, table, columns, initial)
+        _fill(p, run, scan, expected, table, columns, initial, index)
     said = scan.describe()
     why = "" if said is None else f" (the recording is damaged: {said})"
     if set(columns) != set(names) or set(initial) != set(names):
-        raise RecordingError(f"{p}: no announce and ready of both robot and workpiece in run {run!r}{why}")
+        raise RecordingError(f"{p}: no announce and ready of every participant ({', '.join(names)}) in run "
+                             f"{run!r}{why}")
     steps = min(int(table.seen[name].sum()) for name in names)
     for name in names:
         if not table.seen[name][:steps].all():
@@ -310,14 +318,15 @@ def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str,
     # the harness's own time: micro step index times the micro step, not t + h summed
     dt = float(scenario["scenario"]["micro_step_s"])
     rows[1:, 0] = np.round(rows[1:, 0] / dt) * dt
-    series = np.ascontiguousarray(rows).view(DTYPE).reshape(-1)
+    series = np.ascontiguousarray(rows).view(dtype).reshape(-1)
     work = {name: float(table.work[name][:steps].sum()) for name in names}
-    iterations = np.maximum(table.iterations["robot"][:steps], table.iterations["workpiece"][:steps])
+    iterations = np.max([table.iterations[name][:steps] for name in names], axis=0)
+    signs = {n: harness.participant_class(n).work_sign if n in harness.PARTICIPANTS else 1.0 for n in names}
     cs = scenario.get("cosim", {})
     summary: dict[str, Any] = {"kind": "recording", "run": run, "rows": steps + 1,
                                "macro_step_s": float(rows[1, 0] - rows[0, 0]) if steps else cs.get("macro_step_s"),
                                "scheme": cs.get("scheme"), "mean_iterations": float(iterations.mean()) if steps else 0.0,
-                               "energy_residual_J": work["robot"] - work["workpiece"]}
+                               "energy_residual_J": sum(w if signs[n] > 0 else -w for n, w in work.items())}
     if monolithic:
         summary["scheme"] = None
     if "summary" in meta:
