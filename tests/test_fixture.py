@@ -318,7 +318,7 @@ def test_the_monolithic_reference_on_a_fixture_is_the_converged_three_participan
     out = wp.initial_outputs(np.concatenate((y_r, y_f)))
     mono = monolithic.Monolithic(sc)
     assert mono.mounted
-    buf = np.zeros((1, monolithic.NCOLS))
+    buf = np.zeros((1, monolithic.Monolithic(sc).width))
     worst = np.zeros(4)  # robot, tool tip, workpiece, fixture [m]
     peak = np.zeros(4)
     fc_peak = 0.0
@@ -432,7 +432,9 @@ def test_paper_fixture_converged_cosimulation_is_its_monolithic_reference(tmp_pa
     monolithic.run(sc, tmp_path / "mono")
     cs, mono = timeseries.read(tmp_path / "cosim"), timeseries.read(tmp_path / "mono")
     assert len(cs) == len(mono) == 5001
-    worst = max(float(np.abs(cs[q] - mono[q]).max()) for q in timeseries.DOFS)
+    assert mono.dtype.names == cs.dtype.names  # mono writes the fixture's columns too
+    worst = max(float(np.abs(cs[q] - mono[q]).max()) for q in (*timeseries.DOFS, "fixture_x_m", "fixture_y_m",
+                                                                 "fixture_z_m"))
     print("largest dof difference [m]", worst, "mean iterations", result.mean_iterations, "energy residual [J]",
           result.energy_residual_J)
     assert worst <= 1e-12

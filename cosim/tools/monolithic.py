@@ -23,13 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim import interrupts
+from cosim import interrupts, timeseries
 from cosim.jit import njit
 from cosim.newmark import correct, effective_mass, predict
 from cosim.scenario import Scenario
 from cosim.timeseries import NAMES, TimeSeriesWriter
 from fixture_node.model import FixtureParams, fixture_accel
 from fixture_node.model import initial_state as fixture_initial
+from fixture_node.participant import FixtureParticipant
 from robot_node.model import RobotParams, base_motion, robot_accel
 from robot_node.model import initial_state as robot_initial
 from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, P_SEARCH, Cutter, commit_tips, cutting_force
@@ -52,8 +53,9 @@ NCOLS = len(NAMES)
 
 
 @njit(cache=True)
-def record_row(out, row, t, rs, ws, p, fc, theta, kc, dc):
-    """One time-series row (column order of ``cosim.timeseries.COLUMNS``)."""
+def record_row(out, row, t, rs, ws, p, fc, theta, kc, dc, mounted, fs):
+    """One time-series row (column order of ``cosim.timeseries.COLUMNS``, then, mounted, the
+    fixture's columns as its participant observes them: position, velocity)."""
     out[row, 0] = t
     for ax in range(3):
         base = p if ax == 0 else 0.0
@@ -66,6 +68,10 @@ def record_row(out, row, t, rs, ws, p, fc, theta, kc, dc):
         out[row, 19 + ax] = coupling_force(ws[S_XT, ax], ws[S_VT, ax], rs[0, ax], rs[1, ax], kc[ax], dc[ax])
     out[row, 22] = theta % (2.0 * math.pi)
     out[row, 23] = fc[3]
+    if mounted:
+        for ax in range(3):
+            out[row, NCOLS + ax] = fs[0, ax]
+            out[row, NCOLS + 3 + ax] = fs[1, ax]
 
 
 @njit(cache=True, nogil=True)
@@ -147,7 +153,7 @@ def monolithic_advance(rs, ws, step, n, dt, mr, kr, dr, traj, mt, kc, dc, mw, kw
                 ws[S_XW, ax], ws[S_VW, ax] = correct(xwp, vwp, aw1, dt)
             ws[S_FC, ax] = fc1
         commit_tips(ws[S_XT, 0] - ws[S_XW, 0], ws[S_XT, 1] - ws[S_XW, 1], step + i, tipx, tipy, offs)
-        record_row(out, i, (step + i + 1) * dt, rs, ws, p1, fc, cp[P_OMEGA] * (step + i + 1) * dt, kc, dc)
+        record_row(out, i, (step + i + 1) * dt, rs, ws, p1, fc, cp[P_OMEGA] * (step + i + 1) * dt, kc, dc, mounted, fs)
 
 
 @dataclass
@@ -168,10 +174,11 @@ class MonoTally:
     compute_s: float = 0.0
     misses: int = 0
     peaks: np.ndarray = field(default_factory=lambda: np.zeros(NCOLS))
+    names: tuple[str, ...] = NAMES  # of the columns, in order
 
     def result(self) -> MonoResult:
         wall = time.perf_counter() - self.start if self.start else 0.0
-        peak = {name: float(self.peaks[i]) for i, name in enumerate(NAMES) if name != "t_s"}
+        peak = {name: float(self.peaks[i]) for i, name in enumerate(self.names) if name != "t_s"}
         return MonoResult(self.rows, wall, self.compute_s, peak, self.misses)
 
 
@@ -186,6 +193,9 @@ class Monolithic:
         self.mounted = sc["workpiece"]["mount"] == "fixture"
         self.fixture = FixtureParams.from_scenario(sc)
         self.fs = fixture_initial()  # at rest at 0 (read only when mounted)
+        # the row: the paper's columns, and the fixture's after them when there is one
+        self.dtype = timeseries.dtype_with(list(FixtureParticipant.columns)) if self.mounted else timeseries.DTYPE
+        self.width = len(self.dtype.names or ())
         self.cutter = Cutter.from_scenario(sc, self.dt)
         self.rs = robot_initial(self.robot)
         self.ws = workpiece_initial(self.rs[0])
@@ -195,9 +205,10 @@ class Monolithic:
         self.cutter.prefill(0, self.ws[S_XT, 0] - self.ws[S_XW, 0], self.ws[S_XT, 1] - self.ws[S_XW, 1])
 
     def initial_row(self) -> np.ndarray:
-        out = np.zeros((1, NCOLS))
+        out = np.zeros((1, self.width))
         p0, _, _ = base_motion(0.0, self.robot.trajectory)
-        record_row(out, 0, 0.0, self.rs, self.ws, p0, self.fc, 0.0, self.wp.tool_stiffness, self.wp.tool_damping)
+        record_row(out, 0, 0.0, self.rs, self.ws, p0, self.fc, 0.0, self.wp.tool_stiffness, self.wp.tool_damping,
+                   self.mounted, self.fs)
         return out
 
     def advance(self, n: int, out: np.ndarray) -> None:
@@ -214,7 +225,7 @@ def search_misses(sc: Scenario, window: int | None = None, chunk: int = 8192) ->
     mono = Monolithic(sc)
     if window is not None:
         mono.cutter.params[P_SEARCH] = window
-    out = np.zeros((chunk, NCOLS))
+    out = np.zeros((chunk, mono.width))
     done = 0
     while done < sc.n_steps:
         n = min(chunk, sc.n_steps - done)
@@ -240,7 +251,9 @@ def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
     if total % stride:
         raise ValueError(f"{total} micro steps are not a whole number of strides of {stride}")
     chunk = -(-chunk // stride) * stride
-    buf = np.zeros((chunk, NCOLS))
+    buf = np.zeros((chunk, mono.width))
+    if len(tally.peaks) != mono.width:
+        tally.peaks, tally.names = np.zeros(mono.width), tuple(mono.dtype.names or ())
     tally.start = time.perf_counter()
 
     def put(block: np.ndarray, kept: np.ndarray) -> None:
@@ -250,7 +263,7 @@ def run(sc: Scenario, out_dir: str | Path, chunk: int = 8192,
             sink(block)
         np.maximum(tally.peaks, np.abs(block).max(axis=0), out=tally.peaks)
 
-    with TimeSeriesWriter(out_dir / "timeseries.npy", total // stride + 1) as writer:
+    with TimeSeriesWriter(out_dir / "timeseries.npy", total // stride + 1, mono.dtype) as writer:
         with interrupts.deferred():
             first = mono.initial_row()
             put(first, first)
