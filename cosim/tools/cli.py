@@ -683,7 +683,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return _republish(src, run, args)
     if not args.rerun:
         raise UserError("replay: say where to: --rerun spawn | connect [URL] | save FILE.rrd | serve, --bus, "
-                        "or --redrive robot|workpiece")
+                        "or --redrive NAME")
     view = _open_view(args, run)
     n = 0
     for _schema, channel, message in recording.paced(src, args.speed):
@@ -970,7 +970,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--bus", action="store_true", help="republish the recorded messages on Zenoh under a new run id")
     rp.add_argument("--new-run", help="run id for --bus (default: a new one)")
     add_bus_flags(rp, run=None, connect_default=DEFAULT_ENDPOINT, prefix="with --bus: ")
-    rp.add_argument("--redrive", choices=("robot", "workpiece"),
+    rp.add_argument("--redrive", choices=tuple(n for n in PROCESS_COMMANDS if n != "master"),
                     help="run this subsystem fresh against the other's recorded outputs and compare")
     rp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="with --redrive: change the re-driven model's scenario")
