@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -172,7 +172,18 @@ class Master:
         # (participant, name, the one source that feeds all its inputs in order or None), declared
         # and stepping order: the paper's pair takes the short way, no assembly of inputs
         self._plan = [(p, p.name, self.wiring.whole[p.name]) for p in self.participants]
-        self._order_plan = [(p, p.name, self.wiring.whole[p.name]) for p in self.order]
+        # a sweep in the order begins each participant as soon as the ones before it that feed it
+        # have ended, not all the ones before it: two that do not feed each other step at once
+        # (a hop less per sweep on the data plane); the values are the same either way
+        at = {p.name: i for i, p in enumerate(self.order)}
+        self._sweep_plan = [(p, p.name, self.wiring.whole[p.name],
+                             [q for q in self.order if at[q.name] < at[p.name] and q.name in self.wiring.sources[p.name]])
+                            for p in self.order]
+        ends: list[str] = []
+        for _, _, _, needs in self._sweep_plan:
+            ends += [q.name for q in needs if q.name not in ends]
+        ends += [p.name for p in self.order if p.name not in ends]
+        self._reorder = ends != [p.name for p in self.order]  # the outputs come in another order than the order
         self.not_converged = 0
         # what a non-iterative step reports: one pass, nothing measured (read-only)
         self._single = StepStats(1, np.zeros(self.n_ports), True)
@@ -229,6 +240,22 @@ class Master:
     def advance(self) -> StepStats:
         raise NotImplementedError
 
+    def _sweep(self, step: int, n: int, fresh: dict[str, np.ndarray],
+               coeffs: Callable[[str, str | None], np.ndarray]) -> None:
+        """One Gauss-Seidel pass in the order, into ``fresh`` (name -> outputs): a participant's
+        inputs from one before it are that one's fresh outputs (``coeffs`` reads ``fresh``)."""
+        for p, name, whole, needs in self._sweep_plan:
+            for q in needs:
+                if q.name not in fresh:
+                    fresh[q.name] = q.end_step()
+            p.begin_step(step, n, coeffs(name, whole))
+        for p in self.order:
+            if p.name not in fresh:
+                fresh[p.name] = p.end_step()
+
+    def _ordered(self, fresh: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {p.name: fresh[p.name] for p in self.order} if self._reorder else fresh
+
 
 def _stack(parts: list[np.ndarray]) -> np.ndarray:
     return parts[0] if len(parts) == 1 else np.concatenate(parts)
@@ -257,9 +284,9 @@ class GaussSeidel(Master):
                 return interpolation_coeffs(self.history[source][0], fresh[source])
             return self._extrapolated(source)
 
-        for p, name, whole in self._order_plan:
-            fresh[name] = p.step(self.step, n, of(whole) if whole is not None else self.wiring.inputs(name, of))
-        self._accept(fresh)
+        step, inputs = self.step, self.wiring.inputs
+        self._sweep(step, n, fresh, lambda name, whole: of(whole) if whole is not None else inputs(name, of))
+        self._accept(self._ordered(fresh))
         return self._single
 
 
@@ -311,16 +338,18 @@ class Iterative(Master):
         rel = cfg.rel_tol
         inputs = self.wiring.inputs
         step = self.step
+
+        def coeffs(name: str, whole: str | None) -> np.ndarray:
+            if whole is None:
+                return inputs(name, of)
+            if whole in fresh:
+                return interpolation_coeffs(start[whole], fresh[whole])
+            return predicted[whole]
+
         while True:
             fresh = {}
-            for p, name, whole in self._order_plan:
-                if whole is None:
-                    c = inputs(name, of)
-                elif whole in fresh:
-                    c = interpolation_coeffs(start[whole], fresh[whole])
-                else:
-                    c = predicted[whole]
-                fresh[name] = p.step(step, n, c)
+            self._sweep(step, n, fresh, coeffs)
+            fresh = self._ordered(fresh)
             k += 1
             residual = np.zeros(self.n_ports)  # per output port, in the order: kept in the step's stats
             worst = -math.inf
