@@ -113,3 +113,52 @@ class Participant(ABC):
     def close(self) -> None:
         """Release resources."""
         return None
+
+
+class PointMass(Participant):
+    """A participant whose state is one position and velocity per axis (``state``: 2 x 3) and
+    whose outputs are those (the robot, the fixture): the bookkeeping both share. A subclass
+    names its inputs and columns and integrates a macro step in ``_advance`` (its kernel), which
+    writes the interface work of the step to ``self._work[0]``."""
+
+    outputs = (Port("position", "m", 3), Port("velocity", "m/s", 3))
+
+    def __init__(self, state: np.ndarray, micro_step: float) -> None:
+        self.micro_step = micro_step
+        self.state = state
+        self.step_index = 0
+        self._saved = (self.state.copy(), 0)
+        self._out = np.empty(6)
+        self._work = np.zeros(1)
+
+    @abstractmethod
+    def _advance(self, step: int, n_micro: int, coeffs: np.ndarray) -> None:
+        """Integrate ``state`` over n_micro micro steps from ``step``; ``coeffs`` contiguous float64."""
+
+    def _outputs(self) -> np.ndarray:
+        self._out[:3] = self.state[0]
+        self._out[3:] = self.state[1]
+        return self._out.copy()
+
+    def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
+        return self._outputs()
+
+    def save(self) -> None:
+        self._saved[0][:] = self.state
+        self._saved = (self._saved[0], self.step_index)
+
+    def restore(self) -> None:
+        self.state[:] = self._saved[0]
+        self.step_index = self._saved[1]
+
+    def begin_step(self, step: int, n_micro: int, coeffs: np.ndarray) -> None:
+        if step != self.step_index:
+            raise RuntimeError(f"{self.name}: asked for micro step {step}, state is at {self.step_index}")
+        self._advance(step, n_micro, np.ascontiguousarray(coeffs, dtype=np.float64))
+        self.step_index = step + n_micro
+
+    def end_step(self) -> np.ndarray:
+        return self._outputs()
+
+    def interface_work(self) -> float:
+        return float(self._work[0])

@@ -57,6 +57,12 @@ def participant_class(role: str) -> type[Participant]:
     return cls
 
 
+def work_sign(role: str) -> float:
+    """The sign the role's interface work counts with in the energy residual (its model's
+    ``Participant.work_sign``; +1, the default, for a name no model implements)."""
+    return participant_class(role).work_sign if role in PARTICIPANTS else Participant.work_sign
+
+
 def load_participant(role: str, sc: Scenario) -> Participant:
     """The role's native model, or the FMU its scenario section names (cosim.fmu)."""
     from cosim.fmu import factory

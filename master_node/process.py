@@ -322,7 +322,7 @@ def _main(argv: list[str] | None) -> int:
         for name in roles:
             proxies[name] = Checked(inbox, announced[name], sc.data, sc.micro_step, step_wall, args.init_timeout,
                                     expected[name])
-            proxies[name].work_sign = harness.participant_class(name).work_sign
+            proxies[name].work_sign = harness.work_sign(name)
 
         def on_liveliness(key: str, alive: bool) -> None:
             parts = key.split("/")  # cosim/<run>/<name>/alive/<instance>

@@ -4,59 +4,28 @@ from __future__ import annotations
 
 import numpy as np
 
-from cosim.participant import Participant, Port
+from cosim.participant import PointMass, Port
 from cosim.scenario import Scenario
 from robot_node.model import RobotParams, base_motion, initial_state, robot_advance
 
 
-class RobotParticipant(Participant):
+class RobotParticipant(PointMass):
     name = "robot"
     inputs = (Port("force", "N", 3),)
-    outputs = (Port("position", "m", 3), Port("velocity", "m/s", 3))
     columns = ("q1_m", "q2_m", "q3_m", "q4_m", "q5_m", "q6_m", "vr_x_m_s", "vr_y_m_s", "vr_z_m_s")
 
     def __init__(self, params: RobotParams, micro_step: float) -> None:
         self.params = params
-        self.micro_step = micro_step
-        self.state = initial_state(params)
-        self.step_index = 0
-        self._saved = (self.state.copy(), 0)
-        self._out = np.empty(6)
-        self._work = np.zeros(1)
+        super().__init__(initial_state(params), micro_step)
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> RobotParticipant:
         return cls(RobotParams.from_scenario(sc), sc.micro_step)
 
-    def _outputs(self) -> np.ndarray:
-        self._out[:3] = self.state[0]
-        self._out[3:] = self.state[1]
-        return self._out.copy()
-
-    def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
-        return self._outputs()
-
-    def save(self) -> None:
-        self._saved[0][:] = self.state
-        self._saved = (self._saved[0], self.step_index)
-
-    def restore(self) -> None:
-        self.state[:] = self._saved[0]
-        self.step_index = self._saved[1]
-
-    def begin_step(self, step: int, n_micro: int, coeffs: np.ndarray) -> None:
-        if step != self.step_index:
-            raise RuntimeError(f"robot: asked for micro step {step}, state is at {self.step_index}")
+    def _advance(self, step: int, n_micro: int, coeffs: np.ndarray) -> None:
         p = self.params
-        robot_advance(self.state, step, n_micro, self.micro_step, p.mass, p.stiffness, p.damping, p.trajectory,
-                      np.ascontiguousarray(coeffs, dtype=np.float64), self._work)
-        self.step_index = step + n_micro
-
-    def end_step(self) -> np.ndarray:
-        return self._outputs()
-
-    def interface_work(self) -> float:
-        return float(self._work[0])
+        robot_advance(self.state, step, n_micro, self.micro_step, p.mass, p.stiffness, p.damping, p.trajectory, coeffs,
+                      self._work)
 
     def observe(self, out: np.ndarray) -> None:
         base = base_motion(self.step_index * self.micro_step, self.params.trajectory)[0]

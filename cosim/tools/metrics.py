@@ -161,16 +161,13 @@ def step_energy_residual(its: np.ndarray) -> np.ndarray:
     under its class's ``Participant.work_sign``: robot - workpiece for the paper's pair, robot +
     fixture - workpiece on a fixture; a participant that is none of the known models counts +,
     the interface's default)."""
-    from cosim.participant import Participant
     from master_node import harness
 
     total = np.zeros(len(its))
     for name in its.dtype.names or ():
         if name.startswith("work_") and name.endswith("_J"):
-            role = name[len("work_"):-len("_J")]
-            cls = harness.participant_class(role) if role in harness.PARTICIPANTS else Participant
             column = np.asarray(its[name])
-            total = total + column if cls.work_sign > 0 else total - column
+            total = total + column if harness.work_sign(name[len("work_"):-len("_J")]) > 0 else total - column
     return total
 
 

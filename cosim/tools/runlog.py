@@ -321,7 +321,7 @@ def read_series(path: str | Path) -> tuple[np.ndarray, dict[str, Any], dict[str,
     series = np.ascontiguousarray(rows).view(dtype).reshape(-1)
     work = {name: float(table.work[name][:steps].sum()) for name in names}
     iterations = np.max([table.iterations[name][:steps] for name in names], axis=0)
-    signs = {n: harness.participant_class(n).work_sign if n in harness.PARTICIPANTS else 1.0 for n in names}
+    signs = {n: harness.work_sign(n) for n in names}
     cs = scenario.get("cosim", {})
     summary: dict[str, Any] = {"kind": "recording", "run": run, "rows": steps + 1,
                                "macro_step_s": float(rows[1, 0] - rows[0, 0]) if steps else cs.get("macro_step_s"),
