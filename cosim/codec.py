@@ -10,6 +10,7 @@ from typing import Any, TypeVar
 
 import msgspec
 
+from cosim import participant
 from schemas.messages import TYPES, Message, Port
 
 M = TypeVar("M", bound=Message)
@@ -26,6 +27,11 @@ _DECODERS = {name: msgspec.json.Decoder(cls) for name, cls in TYPES.items()}
 def ports(ports: Any) -> list[Port]:
     """A participant's ports (``cosim.participant.Port``) as the wire announces them."""
     return [Port(p.name, p.unit, p.size) for p in ports]
+
+
+def participant_ports(ports: Any) -> tuple[participant.Port, ...]:
+    """The wire's ports (an announcement's, a start's) as a participant's, the other way round."""
+    return tuple(participant.Port(p.name, p.unit, p.size) for p in ports)
 
 
 def encode(message: Message) -> bytes:

@@ -246,10 +246,6 @@ class Peer(Participant):
                 f"expected step {want[0]} iteration {want[1]}: the copies disagree")
 
 
-def _ports(ports: list[Any]) -> tuple[Port, ...]:
-    return tuple(Port(p.name, p.unit, p.size) for p in ports)
-
-
 class Stepper:
     """The stepping loop of one participant process, from ``start`` to its last macro step."""
 
@@ -277,8 +273,9 @@ class Stepper:
                 members.append(Local(model, y0, bus.sender(model.name, "output"), bus.run, instance, self.buffer,
                                      stats))  # the same publisher as the hellos (one order)
             else:
-                members.append(Peer(info.name, info.instance, _ports(info.inputs), _ports(info.outputs), y0,
-                                    model.micro_step, arrivals, start.step_timeout_s, control, reject))
+                ports = codec.participant_ports(info.inputs), codec.participant_ports(info.outputs)
+                members.append(Peer(info.name, info.instance, *ports, y0, model.micro_step, arrivals,
+                                    start.step_timeout_s, control, reject))
                 bus.watch_liveliness(bus.key(info.name, f"alive/{info.instance}"),
                                      lambda key, alive: None if alive else control.lost.add(key.rsplit("/", 1)[-1]))
         self.arrivals = arrivals

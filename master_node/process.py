@@ -104,20 +104,16 @@ def collect(bus: Bus, timeout_s: float, endpoint: str,
         accepted[ann.name] = ann
         log.info("%s joined: instance %s, pid %d on %s", ann.name, ann.instance, ann.pid, ann.host)
     for r in roles:
-        ann, want = accepted[r], expected[r]
-        if (_ports(ann.inputs), _ports(ann.outputs)) not in (want, template[r]):
-            raise HandshakeError(f"ports do not fit: {r} announced inputs ({_desc(_ports(ann.inputs))}), outputs "
-                                 f"({_desc(_ports(ann.outputs))}); this run's {r} has inputs ({_desc(want[0])}), "
-                                 f"outputs ({_desc(want[1])})")
+        want = expected[r]
+        got = (codec.participant_ports(accepted[r].inputs), codec.participant_ports(accepted[r].outputs))
+        if got not in (want, template[r]):
+            raise HandshakeError(f"ports do not fit: {r} announced inputs ({_desc(got[0])}), outputs ({_desc(got[1])}); "
+                                 f"this run's {r} has inputs ({_desc(want[0])}), outputs ({_desc(want[1])})")
     return {r: accepted[r] for r in roles}
 
 
 def _desc(ports: tuple[Port, ...]) -> str:
     return ", ".join(f"{p.name}[{p.size}] {p.unit}" for p in ports)
-
-
-def _ports(ports: list) -> tuple[Port, ...]:
-    return tuple(Port(p.name, p.unit, p.size) for p in ports)
 
 
 def expected_ports(sc: Scenario) -> dict[str, tuple[tuple[Port, ...], tuple[Port, ...]]]:

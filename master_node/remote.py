@@ -148,8 +148,8 @@ class Checked(Participant):
         self.bus = inbox.bus
         self.name = announce.name
         self.instance = announce.instance
-        self.inputs = tuple(Port(p.name, p.unit, p.size) for p in announce.inputs)
-        self.outputs = tuple(Port(p.name, p.unit, p.size) for p in announce.outputs)
+        self.inputs = codec.participant_ports(announce.inputs)
+        self.outputs = codec.participant_ports(announce.outputs)
         if ports is not None:
             self.inputs, self.outputs = ports
         self.columns = tuple(announce.columns)
