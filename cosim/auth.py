@@ -30,6 +30,7 @@ import struct
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +41,14 @@ MAX_SENDERS = 4096  # replay table entries (only senders with valid MACs get one
 _HEADER = struct.Struct("<B8sQq")  # version, sender id, sequence number, send time (ns since the epoch)
 _VERSION = 1
 SEAL_BYTES = _HEADER.size + MAC_BYTES
+# The data plane's outputs carry their own order and origin (run, sender, instance, step and
+# iteration in the payload, checked by cosim.dataplane.Outputs, which refuses any that is not
+# after the last one it took from that sender), so their seal is the MAC alone: version 2, its own
+# MAC domain (a version-1 seal can never pass for one). It saves the header and the sequence
+# bookkeeping on every hop of the critical path (bench/bench_seal.py).
+_BARE = 2
+BARE_SEAL_BYTES = 1 + MAC_BYTES
+_BARE_PREFIX = bytes([_BARE])
 
 
 class RunKeyError(ValueError):
@@ -110,6 +119,13 @@ def _mac(key: bytes, purpose: bytes, data: bytes = b"") -> Any:
     return hashlib.blake2b(data, key=key, digest_size=MAC_BYTES, person=purpose)
 
 
+def _mac_s(key: bytes, purpose: bytes, data: bytes = b"") -> Any:
+    """Keyed BLAKE2s (RFC 7693, 32-bit words; the same 128-bit tag): the data plane's seal. In the
+    running processes it costs about half of BLAKE2b's (bench/bench_seal.py), where a loop of
+    either takes under a microsecond."""
+    return hashlib.blake2s(data, key=key, digest_size=MAC_BYTES, person=purpose)
+
+
 def zenoh_credentials(key: bytes) -> tuple[str, str]:
     """The Zenoh user and password every session of the run uses (derived: the key never leaves)."""
     return "cosim", _mac(key, b"cosim-usrpwd").hexdigest()
@@ -125,19 +141,29 @@ def token_tag(key: bytes | None, logical: str) -> str:
 class _Keyed:
     """Per key expression: the MAC's state after the key expression (copied for each message)."""
 
-    def __init__(self, key: bytes, limit: int) -> None:
+    def __init__(self, key: bytes, limit: int, purpose: bytes = b"cosim-seal", mac: Any = _mac) -> None:
         self._key = key
         self._limit = limit
+        self._purpose = purpose
+        self._new = mac
         self._bases: dict[str, Any] = {}
 
-    def mac(self, key_expr: str, header: bytes, payload: bytes) -> bytes:
+    def base(self, key_expr: str) -> Any:
         base = self._bases.get(key_expr)
         if base is None:
-            base = _mac(self._key, b"cosim-seal", key_expr.encode() + b"\0")
+            base = self._new(self._key, self._purpose, key_expr.encode() + b"\0")
             if len(self._bases) < self._limit:
                 self._bases[key_expr] = base
-        h = base.copy()
+        return base
+
+    def mac(self, key_expr: str, header: bytes, payload: bytes) -> bytes:
+        h = (self._bases.get(key_expr) or self.base(key_expr)).copy()
         h.update(header)
+        h.update(payload)
+        return h.digest()  # type: ignore[no-any-return]
+
+    def bare(self, key_expr: str, payload: bytes) -> bytes:
+        h = (self._bases.get(key_expr) or self.base(key_expr)).copy()
         h.update(payload)
         return h.digest()  # type: ignore[no-any-return]
 
@@ -147,6 +173,7 @@ class Sealer:
 
     def __init__(self, key: bytes) -> None:
         self._macs = _Keyed(key, MAX_SENDERS)
+        self._bare = _Keyed(key, MAX_SENDERS, b"cosim-v2", _mac_s)
         self.sender_id = secrets.token_bytes(8)
         self._seqs: dict[str, itertools.count[int]] = {}
 
@@ -154,6 +181,17 @@ class Sealer:
         seqs = self._seqs.get(key_expr) or self._seqs.setdefault(key_expr, itertools.count(1))
         header = _HEADER.pack(_VERSION, self.sender_id, next(seqs), time.time_ns())  # next(): atomic under the GIL
         return header + self._macs.mac(key_expr, header, payload)
+
+    def bare_sealer(self, key_expr: str) -> Callable[[bytes], bytes]:
+        """The MAC-only seal (version 2) for one key whose payloads carry their own order and
+        origin (the data plane's outputs): whoever takes them must refuse one not after the last."""
+        base, prefix = self._bare.base(key_expr), _BARE_PREFIX
+
+        def seal(payload: bytes) -> bytes:
+            h = base.copy()
+            h.update(payload)
+            return prefix + h.digest()  # type: ignore[no-any-return]
+        return seal
 
 
 class _Slot:
@@ -175,14 +213,21 @@ class Opener:
 
     def __init__(self, key: bytes, own: Sealer) -> None:
         self._macs = _Keyed(key, 256)  # the keys this process hears on are few; strangers' are not cached
+        self._bare = _Keyed(key, 256, b"cosim-v2", _mac_s)
         self._own = own.sender_id  # this process never receives its own messages but from a replay
         self._slots: dict[tuple[bytes, str], _Slot] = {}
         self._lock = threading.Lock()  # Zenoh delivers each link's messages on a thread of its own
 
     def open(self, key_expr: str, payload: bytes, seal: bytes | None) -> tuple[str | None, list[bytes]]:
         """(None, the payloads now due, in order) if the message is the run's own, else (why it is refused, [])."""
-        if seal is None or len(seal) != SEAL_BYTES:
-            return ("no seal (sent without the run key)" if seal is None else "malformed seal"), []
+        if seal is None:
+            return "no seal (sent without the run key)", []
+        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # the order is the taker's to check
+            if hmac.compare_digest(seal[1:], self._bare.bare(key_expr, payload)):
+                return None, [payload]
+            return "bad MAC (not sealed with the run key, or altered)", []
+        if len(seal) != SEAL_BYTES:
+            return "malformed seal", []
         header, mac = seal[:_HEADER.size], seal[_HEADER.size:]
         if not hmac.compare_digest(mac, self._macs.mac(key_expr, header, payload)):
             return "bad MAC (not sealed with the run key, or altered)", []

@@ -143,18 +143,24 @@ class Outputs:
     """The peers' ``output`` messages of the run, from one subscriber declared before the
     handshake, sorted by sender: each peer's attempts arrive in order on their own route."""
 
-    def __init__(self, receiver: Receiver, run: str, reject: Callable[[str], None]) -> None:
+    def __init__(self, receiver: Receiver, run: str, reject: Callable[[str], None],
+                 refuse: Callable[[str, str], None] = lambda name, why: None) -> None:
         self.receiver = receiver
         self.run = run
         self.reject = reject
+        self.refuse = refuse  # (sender, why): a sealed output the run does not take (a replay)
         self.waiting: dict[str, deque[Output]] = {}  # peer name -> arrived for later
         self.instances: dict[str, str] = {}
+        # peer -> (step, iteration) of its last output taken in: each peer's attempts come in
+        # order, so one not after it is a copy (their seal is the MAC alone: cosim.auth, version 2)
+        self.last: dict[str, tuple[int, int]] = {}
         self.hellos: dict[str, int] = {}  # peer -> highest hello flag heard (see Stepper.barrier)
         self._decode = msgspec.json.Decoder(Output).decode
 
     def expect(self, name: str, instance: str) -> None:
         self.instances[name] = instance
         self.waiting[name] = deque()
+        self.last[name] = (HELLO, 1 << 62)
 
     def next(self, name: str, deadline: float, interrupted: Callable[[], bool]) -> Output | None:
         queued = self.waiting.get(name)  # name "": only a hello is wanted
@@ -170,13 +176,20 @@ class Outputs:
                 self.reject(f"output: {exc}")
                 continue
             if msg.run != self.run or self.instances.get(msg.name) != msg.instance:
-                self.reject(f"output: from {msg.name}/{msg.instance} of run {msg.run!r}, not a peer of this run")
+                # sealed, so sent by a process of the run: its own outputs or another run's, sent back
+                self.refuse(msg.name if msg.name in self.instances else "(not a peer)",
+                            f"from {msg.name}/{msg.instance} of run {msg.run!r}, not a peer of this run (a replay)")
                 continue
             if msg.step == HELLO:
                 self.hellos[msg.name] = max(self.hellos.get(msg.name, 0), msg.iteration)
                 if name == "":
                     return msg
                 continue
+            attempt = (msg.step, msg.iteration)
+            if attempt <= self.last[msg.name]:
+                self.refuse(msg.name, f"seen before (a replay of step {msg.step} iteration {msg.iteration})")
+                continue
+            self.last[msg.name] = attempt
             if msg.name == name:
                 return msg
             other = self.waiting[msg.name]
@@ -261,7 +274,7 @@ class Stepper:
         self.total = sc.n_macro
         self.granted = start.grant
         self.grants = grants
-        arrivals = Outputs(outputs, bus.run, reject)
+        arrivals = Outputs(outputs, bus.run, reject, lambda name, why: bus.refuse(bus.key(name, "output"), why))
         self.results = bus.sender(model.name, "results")
         self.buffer = RecordBuffer(bus.run, model.name, instance, sum(p.size for p in model.inputs),
                                    sum(p.size for p in model.outputs), len(model.columns), max(1, start.batch))
@@ -270,8 +283,8 @@ class Stepper:
         for info in start.participants:
             y0 = np.asarray(info.y0, dtype=np.float64)
             if info.name == model.name:
-                members.append(Local(model, y0, bus.sender(model.name, "output"), bus.run, instance, self.buffer,
-                                     stats))  # the same publisher as the hellos (one order)
+                members.append(Local(model, y0, bus.sender(model.name, "output", ordered=True), bus.run, instance,
+                                     self.buffer, stats))  # the same publisher as the hellos (one order)
             else:
                 ports = codec.participant_ports(info.inputs), codec.participant_ports(info.outputs)
                 members.append(Peer(info.name, info.instance, *ports, y0, model.micro_step, arrivals,
@@ -279,7 +292,7 @@ class Stepper:
                 bus.watch_liveliness(bus.key(info.name, f"alive/{info.instance}"),
                                      lambda key, alive: None if alive else control.lost.add(key.rsplit("/", 1)[-1]))
         self.arrivals = arrivals
-        send_output = bus.sender(model.name, "output")
+        send_output = bus.sender(model.name, "output", ordered=True)
         encode = msgspec.json.Encoder().encode
         self.send_hello = lambda flag: send_output(encode(Output(run=bus.run, name=model.name, instance=instance,
                                                                  step=HELLO, iteration=flag, outputs=[])))

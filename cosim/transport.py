@@ -343,7 +343,8 @@ class Bus:
     def key(self, participant: str, message: str) -> str:
         return f"cosim/{self.run}/{participant}/{message}"
 
-    def _refuse(self, key: str, why: str) -> None:
+    def refuse(self, key: str, why: str) -> None:
+        """Count (and log once per kind, sender and cause) a message the run does not take."""
         parts = key.split("/")
         name, kind = (parts[2], parts[3]) if len(parts) >= 4 else ("?", key)
         what = f"{kind} from {name!r}: {re.sub(r'[0-9]+', 'N', why.split(' (')[0])}"
@@ -359,18 +360,18 @@ class Bus:
         payload = sample.payload
         size = len(payload)
         if size > MAX_MESSAGE_BYTES:
-            self._refuse(str(sample.key_expr), f"{size} bytes, more than {MAX_MESSAGE_BYTES}")
+            self.refuse(str(sample.key_expr), f"{size} bytes, more than {MAX_MESSAGE_BYTES}")
             return []
         if self._opener is None:
             return [payload.to_bytes()]
         att = sample.attachment
         key = str(sample.key_expr)
         if att is None:  # refused before its payload is copied: a flood costs no memory
-            self._refuse(key, "no seal (sent without the run key)")
+            self.refuse(key, "no seal (sent without the run key)")
             return []
         why, due = self._opener.open(key, payload.to_bytes(), att.to_bytes())
         if why is not None:
-            self._refuse(key, why)
+            self.refuse(key, why)
         return due
 
     def publish(self, participant: str, message: Message) -> None:
@@ -394,15 +395,22 @@ class Bus:
         for tap in self.taps:
             tap(key, payload, None)
 
-    def sender(self, participant: str, kind: str) -> Callable[[bytes], None]:
-        """A put on one key with its publisher declared once (the data plane's hot path)."""
+    def sender(self, participant: str, kind: str, ordered: bool = False) -> Callable[[bytes], None]:
+        """A put on one key with its publisher declared once (the data plane's hot path).
+        ``ordered``: the payloads carry their own origin and order, and whoever takes them
+        refuses one that is not after the last (cosim.dataplane.Outputs), so the seal is the MAC
+        alone (cosim.auth, version 2)."""
         key = self.key(participant, kind)
         pub = self._publisher(key, EXPRESS)
         if self.taps:
             return lambda payload: self.put(key, payload)
         if self._sealer is None:
             return pub.put  # type: ignore[no-any-return]
-        seal, put = self._sealer.seal, pub.put
+        put = pub.put
+        if ordered:
+            bare = self._sealer.bare_sealer(key)
+            return lambda payload: put(payload, attachment=bare(payload))
+        seal = self._sealer.seal
         return lambda payload: put(payload, attachment=seal(key, payload))
 
     def receiver(self, key: str, capacity: int = 1024) -> Receiver:
@@ -447,7 +455,7 @@ class Bus:
         logical, _, tag = token_key.rpartition("/")
         if self.secret is None or hmac.compare_digest(tag, auth.token_tag(self.secret, logical)):
             return logical
-        self._refuse(logical.replace("/alive/", "/alive-token/", 1), "liveliness token without the run's tag")
+        self.refuse(logical.replace("/alive/", "/alive-token/", 1), "liveliness token without the run's tag")
         return None
 
     def connected_peers(self) -> int:
