@@ -320,6 +320,20 @@ def table(res: dict) -> str:
                                   f"{a['median_cpu_us']['authenticated']:.0f} us ({_pct(a, 'cpu_cost')}) and "
                                   f"{a['median_cpu_us']['sealed']:.0f} us sealed ({_pct(a, 'cpu_sealed_cost')}) against "
                                   f"{a['median_cpu_us']['open']:.0f} us" for a in res["auth"] if "median_cpu_us" in a)]
+    seal = ROOT / "bench" / "results" / "seal.json"
+    if res.get("auth") and seal.exists():
+        sj = json.loads(seal.read_text(encoding="utf-8"))
+        lines += ["", f"The seal on one hop beside the same hop open (`python bench/bench_seal.py`, {sj['date']}: two "
+                      f"processes ping-pong a {sj['payload_bytes']}-byte output through the data plane's put and "
+                      f"receive, {sj['rounds']} rounds of {sj['trips']} round trips per kind in rotating order): open "
+                      f"{sj['open']['us_per_hop']:.1f} us per hop; "
+                      + "; ".join(f"{lane} +{sj[lane]['cost_us_per_hop']:.1f} us (quartiles "
+                                  f"{sj[lane]['cost_quartiles_us'][0]:.1f} to {sj[lane]['cost_quartiles_us'][1]:.1f}; "
+                                  f"timed in place: seal {sj[lane]['in_place_us']['seal']:.1f} us, open "
+                                  f"{sj[lane]['in_place_us']['open']:.1f} us)"
+                                  for lane in ("data plane seal", "general seal"))
+                      + ". Outputs carry the data plane's seal; a macro step has 1 hop (jacobi) or "
+                        "2 x iterations (iterative) of them"]
     if res.get("peers"):
         lines += ["", "Other co-simulation middleware, the same exchange (two participants, one exchange per step, "
                       "loopback): " + "; ".join(f"{p['pattern']} {p['median_us']:.0f} us/step" for p in res["peers"])]

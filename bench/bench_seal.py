@@ -38,6 +38,27 @@ LANES = ("open", "data plane seal", "general seal")
 ORDERS = ((0, 1, 2), (1, 2, 0), (2, 0, 1), (0, 2, 1), (2, 1, 0), (1, 0, 2))
 
 
+def _time_seals(bus: object, acc: dict[str, list[float]]) -> None:
+    """Timers around this bus's seal and open calls (~0.1 us each): what the seal adds in place."""
+    pc = time.perf_counter
+
+    def timed(f: object, label: str) -> object:
+        def g(*a: object) -> object:
+            t = pc()
+            r = f(*a)  # type: ignore[operator]
+            d = acc[label]
+            d[0] += pc() - t
+            d[1] += 1
+            return r
+        return g
+
+    sealer, opener = bus._sealer, bus._opener  # type: ignore[attr-defined]
+    sealer.seal = timed(sealer.seal, "seal")
+    bare = sealer.bare_sealer
+    sealer.bare_sealer = lambda key_expr: timed(bare(key_expr), "seal")
+    opener.open = timed(opener.open, "open")
+
+
 def child(role: str, ports: list[int], blocks: int, trips: int) -> None:
     from cosim import transport
 
@@ -45,12 +66,15 @@ def child(role: str, ports: list[int], blocks: int, trips: int) -> None:
     os.environ.pop("COSIM_SEAL", None)
     me, peer = ("a", "b") if role == "ping" else ("b", "a")
     buses, lanes = [], []
+    timers: dict[str, dict[str, list[float]]] = {}
     for port, k, ordered, run in zip(ports, (None, key, key), (False, True, False), ("sb-o", "sb-b", "sb-g"),
                                      strict=True):
         ep = f"tcp/127.0.0.1:{port}"
         conf = (transport.config(listen=[ep]) if role == "ping"
                 else transport.config(listen=[], connect=[ep], plain_listener=False))
         bus = transport.Bus(run, conf, k)
+        if k is not None:
+            _time_seals(bus, timers.setdefault(LANES[len(buses)], {"seal": [0.0, 0], "open": [0.0, 0]}))
         buses.append(bus)
         lanes.append((bus.sender(me, "output", ordered=ordered), bus.receiver(bus.key(peer, "output"))))
     time.sleep(1.0)
@@ -96,8 +120,9 @@ def child(role: str, ports: list[int], blocks: int, trips: int) -> None:
                 if recv.wait(time.monotonic() + 5) is None:
                     sys.exit("pong: lost ping")
                 send(PAYLOAD)
-    if role == "ping":
-        print(json.dumps(results))
+    timed = {lane: {k: 1e6 * v[0] / max(v[1], 1) for k, v in t.items()} for lane, t in timers.items()}
+    print(json.dumps({"results": results, "timed_" + role: timed}) if role == "ping" else json.dumps(timed),
+          file=sys.stdout if role == "ping" else sys.stderr)
     for bus in buses:
         bus.close()
 
@@ -121,11 +146,12 @@ def main() -> None:
     cmd = [sys.executable, script, "--blocks", str(args.blocks), "--trips", str(args.trips), "--ports", ports]
     ping = subprocess.Popen([*cmd, "--child", "ping"], env=env, stdout=subprocess.PIPE, text=True)
     time.sleep(0.3)
-    pong = subprocess.Popen([*cmd, "--child", "pong"], env=env, stdout=subprocess.DEVNULL)
+    pong = subprocess.Popen([*cmd, "--child", "pong"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
     timeout = 60 + args.blocks * args.trips * 3 * 2e-3
     try:
         out, _ = ping.communicate(timeout=timeout)
-        pong.wait(timeout=10)
+        _, pong_err = pong.communicate(timeout=10)
     finally:
         for p in (ping, pong):
             if p.poll() is None:
@@ -133,18 +159,23 @@ def main() -> None:
                 p.wait()
     if ping.returncode != 0:
         sys.exit(f"bench_seal: ping exited {ping.returncode}")
-    res = json.loads(out)
+    got = json.loads(out)
+    res = got["results"]
+    timed = {lane: {k: (v + json.loads(pong_err.strip().splitlines()[-1])[lane][k]) / 2 for k, v in t.items()}
+             for lane, t in got["timed_ping"].items()}
     summary: dict[str, object] = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                                   "rounds": args.blocks, "trips": args.trips, "payload_bytes": len(PAYLOAD)}
     lines = []
     for lane in LANES:
         entry: dict[str, object] = {"us_per_hop": statistics.median(res[lane])}
         if lane != "open":
+            entry["in_place_us"] = timed[lane]
             diffs = sorted(s - o for s, o in zip(res[lane], res["open"], strict=True))
             entry |= {"cost_us_per_hop": statistics.median(diffs),
                       "cost_quartiles_us": [diffs[len(diffs) // 4], diffs[(3 * len(diffs)) // 4]]}
             lines.append(f"{lane} +{entry['cost_us_per_hop']:.1f} us per hop (quartiles of the rounds "
-                         f"{diffs[len(diffs) // 4]:.1f} to {diffs[(3 * len(diffs)) // 4]:.1f})")
+                         f"{diffs[len(diffs) // 4]:.1f} to {diffs[(3 * len(diffs)) // 4]:.1f}; in place: seal "
+                         f"{timed[lane]['seal']:.1f} us, open {timed[lane]['open']:.1f} us)")
         summary[lane] = entry
     summary["raw"] = res
     args.out.parent.mkdir(parents=True, exist_ok=True)

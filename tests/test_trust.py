@@ -193,3 +193,47 @@ def test_with_tls_no_node_opens_a_plain_listener(monkeypatch: pytest.MonkeyPatch
     assert conf["listen"]["endpoints"] == []  # no certificate of its own: no listener at all
     with pytest.raises(ConfigError, match="with TLS every endpoint must be tls/"):
         process_config("peer", ["tcp/127.0.0.1:7448"], ["tls/router:7447"])
+
+
+def test_an_output_seal_opens_only_its_own_key_and_payload_and_no_other_seal_passes_for_one() -> None:
+    key = auth.new_key()
+    sealer, opener = auth.Sealer(key), auth.Opener(key, auth.Sealer(key))
+    ke, payload = "cosim/r/robot/output", b'{"step":3}'
+    bare = sealer.bare_sealer(ke)(payload)
+    assert len(bare) == auth.BARE_SEAL_BYTES and opener.open(ke, payload, bare) == (None, [payload])
+    assert opener.open("cosim/r/workpiece/output", payload, bare)[0].startswith("bad MAC")  # another key
+    assert opener.open(ke, payload + b" ", bare)[0].startswith("bad MAC")  # altered
+    assert opener.open(ke, payload, auth.Sealer(auth.new_key()).bare_sealer(ke)(payload))[0].startswith("bad MAC")
+    # a version-1 seal's MAC re-dressed as a version-2 one over header + payload: another domain, refused
+    general = sealer.seal(ke, payload)
+    header, mac = general[:-auth.MAC_BYTES], general[-auth.MAC_BYTES:]
+    assert opener.open(ke, header + payload, b"\x02" + mac)[0].startswith("bad MAC")
+    assert opener.open(ke, payload, general) == (None, [payload])  # the general seal still opens
+
+
+def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
+    """The version-2 seal leaves replays to the data plane: an attempt not after the last one taken
+    from that sender, or from an instance not of this run, is refused (counted), never taken."""
+    import msgspec
+
+    from cosim.dataplane import Outputs
+    from schemas.messages import Output
+
+    def out(step: int, iteration: int, instance: str = "w1", name: str = "workpiece") -> bytes:
+        return msgspec.json.encode(Output(run="r", name=name, instance=instance, step=step, iteration=iteration,
+                                          outputs=[float(step)]))
+
+    arriving = [out(0, 0), out(0, 0), out(0, 1), out(0, 0), out(0, 1, "old"), out(0, 1, "r1", "robot"), out(1, 0)]
+
+    class Arrivals:
+        def wait(self, deadline: float, interrupted: object) -> bytes | None:
+            return arriving.pop(0) if arriving else None
+
+    refused: list[tuple[str, str]] = []
+    outputs = Outputs(Arrivals(), "r", lambda why: None, lambda name, why: refused.append((name, why)))  # type: ignore[arg-type]
+    outputs.expect("workpiece", "w1")
+    taken = [outputs.next("workpiece", time.monotonic() + 1, lambda: False) for _ in range(3)]
+    assert [(m.step, m.iteration) for m in taken if m is not None] == [(0, 0), (0, 1), (1, 0)]
+    assert [why.split(" (")[0] for _, why in refused] == ["seen before", "seen before",
+                                                          "from workpiece/old of run 'r', not a peer of this run",
+                                                          "from robot/r1 of run 'r', not a peer of this run"]
