@@ -212,6 +212,8 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
 # 14-17 instead of 24-28 us in the caller, and 4 interleaved pairs of short serial iterative runs
 # favoured it by 2-7 %; but the full 5 s paper run then took 41.5 s instead of 31.6 s in the
 # benchmark (one sample each, `python bench/bench.py --only-targets`), so it is not switched.
+# Interleaved again on 2026-12-16 (1 s of the paper scenario, stepping): jacobi median 1.99 s
+# express against 2.06 s without (5 pairs), iterative 4.50 against 5.19 s (4 pairs).
 EXPRESS = True
 try:  # how long a wait on the critical path spins before it sleeps; a bad value: cosim.usage says so
     SPIN_S = float(os.environ.get("COSIM_SPIN_S", "0.002"))
