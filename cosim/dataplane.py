@@ -176,9 +176,11 @@ class Outputs:
                 self.reject(f"output: {exc}")
                 continue
             if msg.run != self.run or self.instances.get(msg.name) != msg.instance:
-                # sealed, so sent by a process of the run: its own outputs or another run's, sent back
+                # sealed, so sent by a process holding the key: its own outputs or another run's, sent
+                # back. One fixed cause and a known name (what is refused is counted per kind, sender
+                # and cause: a stranger's free text in an open run must not grow that table)
                 self.refuse(msg.name if msg.name in self.instances else "(not a peer)",
-                            f"from {msg.name}/{msg.instance} of run {msg.run!r}, not a peer of this run (a replay)")
+                            "not from a peer of this run (another instance or run: a replay)")
                 continue
             if msg.step == HELLO:
                 self.hellos[msg.name] = max(self.hellos.get(msg.name, 0), msg.iteration)

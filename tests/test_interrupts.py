@@ -213,7 +213,10 @@ def test_mono_kill_9_then_recover(commands: list[Command], tmp_path: Path) -> No
     rec = subprocess.run([PY, "-m", "cosim.cli", "recover", str(out)], capture_output=True, text=True, timeout=60)
     assert rec.returncode == 0, rec.stderr
     summary = assert_outputs(out, "killed", cosim=False)
-    assert summary["rows"] == rows > 1 and summary["kind"] == "monolithic"
+    # a kill between a chunk's rows and the header that counts them leaves rows the header does
+    # not count yet: recover keeps them too (every complete row on disk), so never fewer
+    assert summary["rows"] == len(np.load(out / timeseries.FILENAME)) >= rows > 1
+    assert summary["kind"] == "monolithic"
     again = subprocess.run([PY, "-m", "cosim.cli", "recover", str(out)], capture_output=True, text=True, timeout=60)
     assert again.returncode == 0 and "left as it is" in again.stdout
 

@@ -234,6 +234,6 @@ def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
     outputs.expect("workpiece", "w1")
     taken = [outputs.next("workpiece", time.monotonic() + 1, lambda: False) for _ in range(3)]
     assert [(m.step, m.iteration) for m in taken if m is not None] == [(0, 0), (0, 1), (1, 0)]
-    assert [why.split(" (")[0] for _, why in refused] == ["seen before", "seen before",
-                                                          "from workpiece/old of run 'r', not a peer of this run",
-                                                          "from robot/r1 of run 'r', not a peer of this run"]
+    assert [(name, why.split(" (")[0]) for name, why in refused] == [
+        ("workpiece", "seen before"), ("workpiece", "seen before"),
+        ("workpiece", "not from a peer of this run"), ("(not a peer)", "not from a peer of this run")]
