@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -127,6 +128,13 @@ def auth_cost(repeats: int, duration: float) -> list[dict]:
     return rows
 
 
+def seal_per_hop(rounds: int) -> None:
+    """The seal on one hop beside the same hop open (bench/bench_seal.py -> results/seal.json),
+    which the README's authentication paragraph quotes beside the whole-run figures."""
+    subprocess.run([sys.executable, str(ROOT / "bench" / "bench_seal.py"), "--blocks", str(rounds)], check=True,
+                   timeout=1800)
+
+
 HOPS = {"jacobi": 1, "gauss-seidel": 2, "iterative": 2, "parallel-iterative": 1}  # per iteration (docs/protocol.md)
 FLOOR = {1: "direct-1hop", 2: "direct-2hop"}
 
@@ -214,6 +222,7 @@ def main() -> int:
                     help="re-measure the cost of authentication only, into the existing --out file")
     args = ap.parse_args()
     if args.only_auth:
+        seal_per_hop(10)
         return remeasure(args.out, "auth", lambda: auth_cost(args.repeats, 2.0),
                          lambda day: f"; authentication cost measured with --only-auth --repeats {args.repeats} on {day}")
     if args.only_floor:
@@ -267,6 +276,7 @@ def main() -> int:
             print(f"distributed {scheme} h={h:g}: {d['per_step_us']:.0f} us/step", file=sys.stderr, flush=True)
     res["overheads"] = overheads(1 if args.quick else args.repeats, 0.45 * (0.5 if args.quick else 1.0))
     res["auth"] = auth_cost(1 if args.quick else args.repeats, 0.2 if args.quick else 2.0)
+    seal_per_hop(2 if args.quick else 10)
     res["bench_wall_s"] = time.perf_counter() - started
     res["markdown"] = table(res)
     print(res["markdown"])
