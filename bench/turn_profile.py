@@ -60,8 +60,8 @@ SITE = textwrap.dedent('''
             _wrap(c, "begin_step", "model step"); _wrap(c, "observe", "model observe")
             _wrap(c, "restore", "model restore")
         sender = transport.Bus.sender
-        def timed_sender(self, participant, kind):
-            put = sender(self, participant, kind)
+        def timed_sender(self, participant, kind, ordered=False):
+            put = sender(self, participant, kind, ordered)
             if kind != "output":
                 return put
             def timed_put(payload):
