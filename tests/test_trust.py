@@ -27,7 +27,8 @@ from cosim import auth
 from cosim.transport import ConfigError, free_port, process_config
 
 ROGUE = Path(__file__).with_name("rogue.py")
-SETS = ("cosim.scheme=iterative", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.2")  # iterations: (step, iteration) order
+# iterative: replays of earlier iterations meet the outputs' (step, iteration) order
+SETS = ("cosim.scheme=iterative", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.2")
 
 
 @pytest.fixture
