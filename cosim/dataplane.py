@@ -16,6 +16,8 @@ run: the copies would have disagreed, which the design rules out, so it is repor
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -33,6 +35,9 @@ from cosim.transport import Bus, Receiver
 from schemas.messages import Grant, Output, Start
 
 FLUSH_AGE_S = 0.05  # a block of records goes to the master at least this often: it sees progress
+# Blocks of records waiting for the sending thread; when that many wait (a master far behind), the
+# stepping loop waits too, as the put itself made it wait before: memory stays bounded.
+OUTBOX_BLOCKS = 64
 HELLO = -1  # the step index of the data plane's start barrier
 
 
@@ -278,6 +283,12 @@ class Stepper:
         self.grants = grants
         arrivals = Outputs(outputs, bus.run, reject, lambda name, why: bus.refuse(bus.key(name, "output"), why))
         self.results = bus.sender(model.name, "results")
+        # The record blocks go to the master from a thread of their own: a put of a block took 0.2-0.45
+        # ms in the running processes (one every ~32 steps, 51 us in isolation), all of it on the
+        # critical path when the stepping loop made it. Zenoh's put releases the GIL.
+        self._outbox: queue.Queue[bytes | None] = queue.Queue(maxsize=OUTBOX_BLOCKS)
+        self._sending = threading.Thread(target=self._send_results, name="results", daemon=True)
+        self.send_failed: str | None = None
         self.buffer = RecordBuffer(bus.run, model.name, instance, sum(p.size for p in model.inputs),
                                    sum(p.size for p in model.outputs), len(model.columns), max(1, start.batch))
         self.oldest = 0.0
@@ -334,7 +345,27 @@ class Stepper:
 
     def flush(self) -> None:
         if len(self.buffer):
-            self.results(codec.encode(self.buffer.take()))
+            block = codec.encode(self.buffer.take())
+            if self._sending.is_alive():
+                self._outbox.put(block)
+            else:
+                self.results(block)
+
+    def _send_results(self) -> None:
+        """The sending thread: each block in the order taken, until the ``None`` at the end."""
+        while (block := self._outbox.get()) is not None:
+            try:
+                self.results(block)
+            except Exception as exc:  # a closed session: the master's deadline and liveliness say the rest
+                if self.send_failed is None:
+                    self.send_failed = str(exc)
+                    self.log.error("cannot send records to the master: %s", exc)
+
+    def _drain(self, timeout_s: float = 10.0) -> None:
+        """Every block taken so far handed to Zenoh before the loop returns (the master's bye waits)."""
+        if self._sending.is_alive():
+            self._outbox.put(None)
+            self._sending.join(timeout_s)
 
     def _wait_grant(self, step: int) -> None:
         self.flush()
@@ -360,6 +391,7 @@ class Stepper:
         control = self.control
         buffer = self.buffer
         clock = time.monotonic
+        self._sending.start()
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", algorithms.ConvergenceWarning)  # the master counts them
@@ -380,6 +412,7 @@ class Stepper:
                         self.flush()
         finally:
             self.flush()
+            self._drain()
 
 
 __all__ = ["Stepper", "Local", "Peer", "Control", "PeerLostError", "Ended", "FLUSH_AGE_S"]
