@@ -142,8 +142,8 @@ def main() -> None:
 
     ports = ",".join(str(transport.free_port()) for _ in LANES)
     env = dict(os.environ, SEALBENCH_KEY=auth.new_key().hex())
-    script = os.environ.get("SEALBENCH_SCRIPT", str(Path(__file__).resolve()))  # a variant's wrapper
-    cmd = [sys.executable, script, "--blocks", str(args.blocks), "--trips", str(args.trips), "--ports", ports]
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--blocks", str(args.blocks), "--trips", str(args.trips),
+           "--ports", ports]
     ping = subprocess.Popen([*cmd, "--child", "ping"], env=env, stdout=subprocess.PIPE, text=True)
     time.sleep(0.3)
     pong = subprocess.Popen([*cmd, "--child", "pong"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,

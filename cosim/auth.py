@@ -114,16 +114,12 @@ def load(environ: dict[str, str] | None = None) -> bytes | None:
                     "process of the run), or COSIM_INSECURE=1 to let anyone on the network take part")
 
 
-def _mac(key: bytes, purpose: bytes, data: bytes = b"") -> Any:
-    """Keyed BLAKE2b, one domain per purpose (``person``): a tag for one use is no tag for another."""
-    return hashlib.blake2b(data, key=key, digest_size=MAC_BYTES, person=purpose)
-
-
-def _mac_s(key: bytes, purpose: bytes, data: bytes = b"") -> Any:
-    """Keyed BLAKE2s (RFC 7693, 32-bit words; the same 128-bit tag): the data plane's seal. In the
-    running processes it costs about half of BLAKE2b's (bench/bench_seal.py), where a loop of
-    either takes under a microsecond."""
-    return hashlib.blake2s(data, key=key, digest_size=MAC_BYTES, person=purpose)
+def _mac(key: bytes, purpose: bytes, data: bytes = b"", algorithm: Any = hashlib.blake2b) -> Any:
+    """Keyed BLAKE2 (RFC 7693), one domain per purpose (``person``): a tag for one use is no tag
+    for another. BLAKE2b for everything but the data plane's outputs, which take BLAKE2s (32-bit
+    words, the same 128-bit tag): in place, its seal and open took 1.1-1.3 and 2.4-3.3 us against
+    1.7-2.0 and 4.7-6.3 us for the general seal (bench/bench_seal.py)."""
+    return algorithm(data, key=key, digest_size=MAC_BYTES, person=purpose)
 
 
 def zenoh_credentials(key: bytes) -> tuple[str, str]:
@@ -141,17 +137,17 @@ def token_tag(key: bytes | None, logical: str) -> str:
 class _Keyed:
     """Per key expression: the MAC's state after the key expression (copied for each message)."""
 
-    def __init__(self, key: bytes, limit: int, purpose: bytes = b"cosim-seal", mac: Any = _mac) -> None:
+    def __init__(self, key: bytes, limit: int, purpose: bytes = b"cosim-seal", algorithm: Any = hashlib.blake2b) -> None:
         self._key = key
         self._limit = limit
         self._purpose = purpose
-        self._new = mac
+        self._algorithm = algorithm
         self._bases: dict[str, Any] = {}
 
     def base(self, key_expr: str) -> Any:
         base = self._bases.get(key_expr)
         if base is None:
-            base = self._new(self._key, self._purpose, key_expr.encode() + b"\0")
+            base = _mac(self._key, self._purpose, key_expr.encode() + b"\0", self._algorithm)
             if len(self._bases) < self._limit:
                 self._bases[key_expr] = base
         return base
@@ -173,7 +169,7 @@ class Sealer:
 
     def __init__(self, key: bytes) -> None:
         self._macs = _Keyed(key, MAX_SENDERS)
-        self._bare = _Keyed(key, MAX_SENDERS, b"cosim-v2", _mac_s)
+        self._bare = _Keyed(key, MAX_SENDERS, b"cosim-v2", hashlib.blake2s)
         self.sender_id = secrets.token_bytes(8)
         self._seqs: dict[str, itertools.count[int]] = {}
 
@@ -185,13 +181,8 @@ class Sealer:
     def bare_sealer(self, key_expr: str) -> Callable[[bytes], bytes]:
         """The MAC-only seal (version 2) for one key whose payloads carry their own order and
         origin (the data plane's outputs): whoever takes them must refuse one not after the last."""
-        base, prefix = self._bare.base(key_expr), _BARE_PREFIX
-
-        def seal(payload: bytes) -> bytes:
-            h = base.copy()
-            h.update(payload)
-            return prefix + h.digest()  # type: ignore[no-any-return]
-        return seal
+        bare, prefix = self._bare.bare, _BARE_PREFIX
+        return lambda payload: prefix + bare(key_expr, payload)
 
 
 class _Slot:
@@ -213,7 +204,7 @@ class Opener:
 
     def __init__(self, key: bytes, own: Sealer) -> None:
         self._macs = _Keyed(key, 256)  # the keys this process hears on are few; strangers' are not cached
-        self._bare = _Keyed(key, 256, b"cosim-v2", _mac_s)
+        self._bare = _Keyed(key, 256, b"cosim-v2", hashlib.blake2s)
         self._own = own.sender_id  # this process never receives its own messages but from a replay
         self._slots: dict[tuple[bytes, str], _Slot] = {}
         self._lock = threading.Lock()  # Zenoh delivers each link's messages on a thread of its own

@@ -149,7 +149,7 @@ class Outputs:
     handshake, sorted by sender: each peer's attempts arrive in order on their own route."""
 
     def __init__(self, receiver: Receiver, run: str, reject: Callable[[str], None],
-                 refuse: Callable[[str, str], None] = lambda name, why: None) -> None:
+                 refuse: Callable[[str, str], None]) -> None:
         self.receiver = receiver
         self.run = run
         self.reject = reject
@@ -288,7 +288,7 @@ class Stepper:
         # critical path when the stepping loop made it. Zenoh's put releases the GIL.
         self._outbox: queue.Queue[bytes | None] = queue.Queue(maxsize=OUTBOX_BLOCKS)
         self._sending = threading.Thread(target=self._send_results, name="results", daemon=True)
-        self.send_failed: str | None = None
+        self._send_failed = False  # logged once
         self.buffer = RecordBuffer(bus.run, model.name, instance, sum(p.size for p in model.inputs),
                                    sum(p.size for p in model.outputs), len(model.columns), max(1, start.batch))
         self.oldest = 0.0
@@ -357,8 +357,8 @@ class Stepper:
             try:
                 self.results(block)
             except Exception as exc:  # a closed session: the master's deadline and liveliness say the rest
-                if self.send_failed is None:
-                    self.send_failed = str(exc)
+                if not self._send_failed:
+                    self._send_failed = True
                     self.log.error("cannot send records to the master: %s", exc)
 
     def _drain(self, timeout_s: float = 10.0) -> None:
