@@ -57,6 +57,8 @@ def _time_seals(bus: object, acc: dict[str, list[float]]) -> None:
     bare = sealer.bare_sealer
     sealer.bare_sealer = lambda key_expr: timed(bare(key_expr), "seal")
     opener.open = timed(opener.open, "open")
+    bare_open = opener.bare_opener
+    opener.bare_opener = lambda: timed(bare_open(), "open")
 
 
 def child(role: str, ports: list[int], blocks: int, trips: int) -> None:
@@ -76,7 +78,7 @@ def child(role: str, ports: list[int], blocks: int, trips: int) -> None:
         if k is not None:
             _time_seals(bus, timers.setdefault(LANES[len(buses)], {"seal": [0.0, 0], "open": [0.0, 0]}))
         buses.append(bus)
-        lanes.append((bus.sender(me, "output", ordered=ordered), bus.receiver(bus.key(peer, "output"))))
+        lanes.append((bus.sender(me, "output", ordered=ordered), bus.receiver(bus.key(peer, "output"), ordered=ordered)))
     time.sleep(1.0)
     # meet: ping sends until pong answers, on each lane
     for send, recv in lanes:

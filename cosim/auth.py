@@ -158,11 +158,6 @@ class _Keyed:
         h.update(payload)
         return h.digest()  # type: ignore[no-any-return]
 
-    def bare(self, key_expr: str, payload: bytes) -> bytes:
-        h = (self._bases.get(key_expr) or self.base(key_expr)).copy()
-        h.update(payload)
-        return h.digest()  # type: ignore[no-any-return]
-
 
 class Sealer:
     """Seals what one process (one Zenoh session) puts: one sequence per key, from 1."""
@@ -181,8 +176,13 @@ class Sealer:
     def bare_sealer(self, key_expr: str) -> Callable[[bytes], bytes]:
         """The MAC-only seal (version 2) for one key whose payloads carry their own order and
         origin (the data plane's outputs): whoever takes them must refuse one not after the last."""
-        bare, prefix = self._bare.bare, _BARE_PREFIX
-        return lambda payload: prefix + bare(key_expr, payload)
+        copy, prefix = self._bare.base(key_expr).copy, _BARE_PREFIX
+
+        def seal(payload: bytes) -> bytes:
+            h = copy()
+            h.update(payload)
+            return prefix + h.digest()  # type: ignore[no-any-return]
+        return seal
 
 
 class _Slot:
@@ -213,10 +213,8 @@ class Opener:
         """(None, the payloads now due, in order) if the message is the run's own, else (why it is refused, [])."""
         if seal is None:
             return "no seal (sent without the run key)", []
-        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # the order is the taker's to check
-            if hmac.compare_digest(seal[1:], self._bare.bare(key_expr, payload)):
-                return None, [payload]
-            return "bad MAC (not sealed with the run key, or altered)", []
+        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # only keys of ordered payloads take one
+            return "an output's seal (version 2) on a key that takes none", []
         if len(seal) != SEAL_BYTES:
             return "malformed seal", []
         header, mac = seal[:_HEADER.size], seal[_HEADER.size:]
@@ -252,6 +250,18 @@ class Opener:
                 slot.next += 1
             return None, due
 
+
+    def bare_opener(self) -> Callable[[str, bytes, bytes], bool]:
+        """Whether a version-2 seal is the run's over (key expression, payload): for the keys whose
+        payloads carry their own origin and order, which the taker checks (cosim.dataplane.Outputs).
+        Those keys take no other seal, and no other key takes this one (:meth:`open`)."""
+        base, prefix, equal = self._bare.base, _BARE_PREFIX, hmac.compare_digest
+
+        def verify(key_expr: str, payload: bytes, seal: bytes) -> bool:
+            h = base(key_expr).copy()
+            h.update(payload)
+            return equal(seal, prefix + h.digest())
+        return verify
 
 def fingerprint(key: bytes) -> str:
     """A short public name of a key (logs, summaries): says which key, reveals nothing of it."""

@@ -102,7 +102,7 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
             control.ended = True
         inbox.put(("master-alive" if alive else "master-lost", b""))
 
-    outputs = bus.receiver(bus.key("*", "output"))
+    outputs = bus.receiver(bus.key("*", "output"), ordered=True)
     grants = bus.receiver(bus.key("master", "grant"), capacity=64)
     bus.subscribe(bus.key(name, "init"), lambda key, payload: inbox.put(("init", payload)))
     bus.subscribe(bus.key(name, "start"), lambda key, payload: inbox.put(("start", payload)))

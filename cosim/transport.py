@@ -33,7 +33,7 @@ import tempfile
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import zenoh
@@ -228,7 +228,7 @@ class Receiver:
     ~45 us; a spin without the yield starves the other processes of a 2-core machine), then polls
     at 50 us, then 1 ms, so a long wait costs no CPU."""
 
-    def __init__(self, sub: Any, accept: Callable[[Any], list[bytes]]) -> None:
+    def __init__(self, sub: Any, accept: Callable[[Any], Sequence[bytes]]) -> None:
         self._sub = sub
         self._accept = accept
         self._due: deque[bytes] = deque()
@@ -400,29 +400,61 @@ class Bus:
     def sender(self, participant: str, kind: str, ordered: bool = False) -> Callable[[bytes], None]:
         """A put on one key with its publisher declared once (the data plane's hot path).
         ``ordered``: the payloads carry their own origin and order, and whoever takes them
-        refuses one that is not after the last (cosim.dataplane.Outputs), so the seal is the MAC
-        alone (cosim.auth, version 2)."""
+        (``receiver(..., ordered=True)``) refuses one that is not after the last
+        (cosim.dataplane.Outputs), so the seal is the MAC alone (cosim.auth, version 2)."""
         key = self.key(participant, kind)
         pub = self._publisher(key, EXPRESS)
-        if self.taps:
-            return lambda payload: self.put(key, payload)
-        if self._sealer is None:
-            return pub.put  # type: ignore[no-any-return]
         put = pub.put
-        if ordered:
-            bare = self._sealer.bare_sealer(key)
-            return lambda payload: put(payload, attachment=bare(payload))
-        seal = self._sealer.seal
-        return lambda payload: put(payload, attachment=seal(key, payload))
+        if self._sealer is None:
+            send: Callable[[bytes], None] = put
+        elif ordered:
+            seal = self._sealer.bare_sealer(key)
 
-    def receiver(self, key: str, capacity: int = 1024) -> Receiver:
+            def send(payload: bytes) -> None:
+                put(payload, attachment=seal(payload))
+        else:
+            general = self._sealer.seal
+
+            def send(payload: bytes) -> None:
+                put(payload, attachment=general(key, payload))
+        if not self.taps:
+            return send
+        taps = self.taps
+
+        def send_tapped(payload: bytes) -> None:
+            send(payload)
+            for tap in taps:
+                tap(key, payload, None)
+        return send_tapped
+
+    def receiver(self, key: str, capacity: int = 1024, ordered: bool = False) -> Receiver:
         """Polled subscriber of other processes' messages. Declare it well before the first
-        message is due: a put reaches only the subscribers its session knows of already."""
+        message is due: a put reaches only the subscribers its session knows of already.
+        ``ordered``: of ``sender(..., ordered=True)`` payloads, whose order the taker checks."""
         # a ring drops the oldest when full: a flood cannot grow memory or block Zenoh's receive
         sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity),
                                               allowed_origin=zenoh.Locality.REMOTE)
         self._entities.append(sub)
-        return Receiver(sub, self._accept)
+        return Receiver(sub, self._accept_ordered() if ordered and self._opener is not None else self._accept)
+
+    def _accept_ordered(self) -> Callable[[Any], tuple[bytes, ...]]:
+        """:meth:`_accept` for ordered payloads: the version-2 seal only, in as few steps as it
+        takes (it runs once per hop on the critical path: bench/bench_seal.py)."""
+        assert self._opener is not None
+        verify, refuse = self._opener.bare_opener(), self.refuse
+
+        def accept(sample: Any) -> tuple[bytes, ...]:
+            payload, att = sample.payload, sample.attachment
+            if att is None or len(payload) > MAX_MESSAGE_BYTES:  # refused before a copy: a flood costs no memory
+                refuse(str(sample.key_expr), "no seal (sent without the run key)" if att is None
+                       else f"{len(payload)} bytes, more than {MAX_MESSAGE_BYTES}")
+                return ()
+            data, key = payload.to_bytes(), str(sample.key_expr)
+            if verify(key, data, att.to_bytes()):
+                return (data,)
+            refuse(key, "bad MAC (not sealed with the run key, or altered)")
+            return ()
+        return accept
 
     def subscribe(self, key: str, callback: Callable[[str, bytes], None]) -> None:
         def on_sample(sample: zenoh.Sample) -> None:

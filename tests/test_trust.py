@@ -199,17 +199,23 @@ def test_with_tls_no_node_opens_a_plain_listener(monkeypatch: pytest.MonkeyPatch
 def test_an_output_seal_opens_only_its_own_key_and_payload_and_no_other_seal_passes_for_one() -> None:
     key = auth.new_key()
     sealer, opener = auth.Sealer(key), auth.Opener(key, auth.Sealer(key))
+    verify = opener.bare_opener()
     ke, payload = "cosim/r/robot/output", b'{"step":3}'
     bare = sealer.bare_sealer(ke)(payload)
-    assert len(bare) == auth.BARE_SEAL_BYTES and opener.open(ke, payload, bare) == (None, [payload])
-    assert opener.open("cosim/r/workpiece/output", payload, bare)[0].startswith("bad MAC")  # another key
-    assert opener.open(ke, payload + b" ", bare)[0].startswith("bad MAC")  # altered
-    assert opener.open(ke, payload, auth.Sealer(auth.new_key()).bare_sealer(ke)(payload))[0].startswith("bad MAC")
+    assert len(bare) == auth.BARE_SEAL_BYTES and verify(ke, payload, bare)
+    assert not verify("cosim/r/workpiece/output", payload, bare)  # another key
+    assert not verify(ke, payload + b" ", bare)  # altered
+    assert not verify(ke, payload, auth.Sealer(auth.new_key()).bare_sealer(ke)(payload))  # another run's key
+    assert not verify(ke, payload, bare[:-1]) and not verify(ke, payload, b"")  # cut
     # a version-1 seal's MAC re-dressed as a version-2 one over header + payload: another domain, refused
     general = sealer.seal(ke, payload)
     header, mac = general[:-auth.MAC_BYTES], general[-auth.MAC_BYTES:]
-    assert opener.open(ke, header + payload, b"\x02" + mac)[0].startswith("bad MAC")
-    assert opener.open(ke, payload, general) == (None, [payload])  # the general seal still opens
+    assert not verify(ke, header + payload, b"\x02" + mac)
+    assert not verify(ke, payload, general)  # keys of ordered payloads take no other seal
+    # and no other key takes an output's seal: replayed on a grant's key, it is refused there
+    assert opener.open("cosim/r/master/grant", payload, sealer.bare_sealer("cosim/r/master/grant")(payload))[0] \
+        .startswith("an output's seal")
+    assert opener.open(ke, payload, general) == (None, [payload])  # the general seal opens on the general path
 
 
 def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
