@@ -48,6 +48,20 @@ SITE = textwrap.dedent('''
         _wrap(dataplane.Stepper, "run", "run")
         _wrap(transport.Bus, "_accept", "accept (seal opened)")
         _wrap(auth.Opener, "open", "  of which open")
+        for owner, attr, label in ((transport.Bus, "_accept_ordered", "accept (seal opened)"),
+                                   (auth.Opener, "bare_opener", "  of which open")):
+            def make(orig=getattr(owner, attr), label=label):
+                def timed_factory(self):
+                    f = orig(self)
+                    def timed(*a):
+                        t = pc()
+                        try:
+                            return f(*a)
+                        finally:
+                            d = _acc.setdefault(label, [0.0, 0]); d[0] += pc() - t; d[1] += 1
+                    return timed
+                return timed_factory
+            setattr(owner, attr, make())
         _wrap(dataplane.Local, "begin_step", "own step, send, record")
         _wrap(records.RecordBuffer, "add", "record buffer")
         _wrap(algorithms.Master, "_residual", "convergence test")

@@ -49,6 +49,7 @@ SEAL_BYTES = _HEADER.size + MAC_BYTES
 _BARE = 2
 BARE_SEAL_BYTES = 1 + MAC_BYTES
 _BARE_PREFIX = bytes([_BARE])
+ORDERED_SUFFIX = "/output"  # the keys whose payloads carry their own origin and order (the data plane's outputs)
 
 
 class RunKeyError(ValueError):
@@ -205,6 +206,7 @@ class Opener:
     def __init__(self, key: bytes, own: Sealer) -> None:
         self._macs = _Keyed(key, 256)  # the keys this process hears on are few; strangers' are not cached
         self._bare = _Keyed(key, 256, b"cosim-v2", hashlib.blake2s)
+        self._verify = self.bare_opener()
         self._own = own.sender_id  # this process never receives its own messages but from a replay
         self._slots: dict[tuple[bytes, str], _Slot] = {}
         self._lock = threading.Lock()  # Zenoh delivers each link's messages on a thread of its own
@@ -213,8 +215,12 @@ class Opener:
         """(None, the payloads now due, in order) if the message is the run's own, else (why it is refused, [])."""
         if seal is None:
             return "no seal (sent without the run key)", []
-        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # only keys of ordered payloads take one
-            return "an output's seal (version 2) on a key that takes none", []
+        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # only the outputs' keys take one
+            if not key_expr.endswith(ORDERED_SUFFIX):
+                return "an output's seal (version 2) on a key that takes none", []
+            if self._verify(key_expr, payload, seal):  # their order is the taker's to check (cosim record)
+                return None, [payload]
+            return "bad MAC (not sealed with the run key, or altered)", []
         if len(seal) != SEAL_BYTES:
             return "malformed seal", []
         header, mac = seal[:_HEADER.size], seal[_HEADER.size:]
@@ -254,7 +260,8 @@ class Opener:
     def bare_opener(self) -> Callable[[str, bytes, bytes], bool]:
         """Whether a version-2 seal is the run's over (key expression, payload): for the keys whose
         payloads carry their own origin and order, which the taker checks (cosim.dataplane.Outputs).
-        Those keys take no other seal, and no other key takes this one (:meth:`open`)."""
+        Those keys take no other seal on the data plane's receiver (cosim.transport), and no key
+        but theirs (``ORDERED_SUFFIX``) takes this one anywhere (:meth:`open`)."""
         base, prefix, equal = self._bare.base, _BARE_PREFIX, hmac.compare_digest
 
         def verify(key_expr: str, payload: bytes, seal: bytes) -> bool:

@@ -17,10 +17,12 @@ import stat
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 from test_distributed import SHORT, Procs, assert_identical, in_process, wait_all, wait_for
 
 from cosim import auth
@@ -54,8 +56,10 @@ def _listening(port: int) -> bool:
 
 
 def _attacked_run(procs: Procs, tmp_path: Path, run: str, sets: tuple[str, ...], seconds: float,
+                  record: Path | None = None,
                   ) -> tuple[dict[str, subprocess.Popen[bytes]], subprocess.Popen[bytes], Path, list[float]]:
-    """Master first, then the rogue (linked before anyone announces), then the participants."""
+    """Master first (and ``cosim record`` to ``record``), then the rogue (linked before anyone
+    announces), then the participants."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out"
     sargs = [x for kv in sets for x in ("--set", kv)]
@@ -64,6 +68,9 @@ def _attacked_run(procs: Procs, tmp_path: Path, run: str, sets: tuple[str, ...],
     port = int(endpoint.rsplit(":", 1)[1])
     wait_for(lambda: _listening(port), 60, "the master to listen")
     time.sleep(0.5)
+    if record is not None:
+        procs.start("recorder", "-m", "cosim.cli", "record", "--run", run, "--connect", endpoint, "--out", str(record))
+        wait_for(lambda: "recording run" in procs.log("recorder"), 60, "the recorder to be ready")
     rss = [_rss_mb(master.pid)] * 2  # the master's resident memory before the rogue, and after its flood
     rogue = procs.start("rogue", str(ROGUE), run, endpoint, str(seconds), str(SHORT))
     wait_for(lambda: "linked" in procs.log("rogue"), 30, "the rogue to try to link")
@@ -102,7 +109,8 @@ def test_every_forged_replayed_or_flooded_message_is_refused(procs: Procs, tmp_p
     """Forged init, start, outputs, stop and error; announcing as the workpiece first; squatted
     liveliness tokens; every sealed message replayed; 1 MB announcements mid-run. None counts."""
     monkeypatch.setenv("COSIM_ZENOH_AUTH", "0")  # (the default by hand) the rogue may link: only the seals stand
-    ps, rogue, out, rss = _attacked_run(procs, tmp_path, "siege", SETS, 60.0)
+    mcap = tmp_path / "bus.mcap"
+    ps, rogue, out, rss = _attacked_run(procs, tmp_path, "siege", SETS, 60.0, record=mcap)
     codes = wait_all(ps, 120)
     rogue.kill()
     rogue.wait(timeout=30)
@@ -123,6 +131,20 @@ def test_every_forged_replayed_or_flooded_message_is_refused(procs: Procs, tmp_p
     for name in ("robot", "workpiece"):
         log = procs.log(name)
         assert "another 'workpiece'" not in log and "Traceback" not in log
+    # the bus recorder took every output once: the rogue's copies of them were refused, not recorded
+    wait_for(lambda: "recorded" in procs.log("recorder"), 60, "the recorder to finish")
+    assert "refused" in procs.log("recorder") and "Traceback" not in procs.log("recorder"), procs.log("recorder")
+    attempts: Counter[tuple[str, str, int, int]] = Counter()
+    with open(mcap, "rb") as fh:
+        for _schema, channel, message in make_reader(fh).iter_messages():
+            if channel.topic.endswith("/output"):
+                out_msg = json.loads(message.data)
+                if out_msg["step"] >= 0:  # the start barrier's hellos repeat by design
+                    attempts[(out_msg["name"], out_msg["instance"], out_msg["step"], out_msg["iteration"])] += 1
+    assert attempts and max(attempts.values()) == 1, attempts.most_common(3)
+    for name in ("robot", "workpiece"):
+        assert sum(1 for a in attempts if a[0] == name) == summary["participants"][name]["bye"]["commands"]
+
 
 
 def test_without_a_key_a_node_refuses_to_start_unless_told_insecure(tmp_path: Path) -> None:
@@ -216,6 +238,9 @@ def test_an_output_seal_opens_only_its_own_key_and_payload_and_no_other_seal_pas
     assert opener.open("cosim/r/master/grant", payload, sealer.bare_sealer("cosim/r/master/grant")(payload))[0] \
         .startswith("an output's seal")
     assert opener.open(ke, payload, general) == (None, [payload])  # the general seal opens on the general path
+    # where observers take outputs (cosim record): the MAC alone, the copies are theirs to refuse
+    assert opener.open(ke, payload, bare) == (None, [payload])
+    assert opener.open(ke, payload + b" ", bare)[0].startswith("bad MAC")
 
 
 def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:

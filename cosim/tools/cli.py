@@ -553,7 +553,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     except OSError as exc:  # a full disk: the chunks written so far stay readable (cosim recover)
         raise RunFailedError(f"record: {exc.filename or args.out}: cannot write ({exc.strerror}); the recording is "
                              f"cut") from None
-    print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}", flush=True)
+    refused = sum(log.refused.values())
+    print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}"
+          + (f"; refused {refused} (not sealed by the run's key, or copies; in the log once per kind, sender and "
+             f"cause)" if refused else ""), flush=True)
     return 0
 
 

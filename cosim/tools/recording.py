@@ -30,7 +30,7 @@ import os
 import threading
 import time
 import warnings
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -77,6 +77,7 @@ class McapLog:
         self._lock = threading.Lock()
         self.counts: dict[str, int] = {}
         self.written = 0
+        self.refused: dict[str, int] = {}  # what the bus refused while recording (cosim.transport.Bus.refuse)
         self.closed = False
 
     def add(self, key: str, payload: bytes, publish_ns: int | None = None) -> None:
@@ -183,7 +184,12 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     end_at: list[float] = []
     saw_init = threading.Event()
 
+    copies = _Copies(run)
+
     def on_sample(key: str, payload: bytes, publish_ns: int | None) -> None:
+        if bus.sealed and key.endswith(auth.ORDERED_SUFFIX) and not copies.new(payload):
+            bus.refuse(key, "seen before (a replay)")
+            return
         log.add(key, payload, publish_ns)
         if key.endswith("/master/stop"):
             end_at.append(time.monotonic() + grace_s)
@@ -215,9 +221,55 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
                 break
             finished.wait(0.05)
     finally:
+        log.refused = dict(bus.refused)
         bus.close()
         log.close()
     return log
+
+
+class _Copies:
+    """Which outputs a recorder has taken already. Outputs carry the MAC alone (cosim.auth,
+    version 2): a copy of one passes it, and whoever takes them must refuse copies. The
+    participants do it by order (cosim.dataplane.Outputs: at most one output per peer is in
+    flight there). A recorder sees them all, on links that may lag: a stranger's copy of a later
+    output can come before the original of an earlier one, so it remembers the last ``WINDOW``
+    attempts of each sender, and one older than those as taken. The start barrier's hellos repeat
+    by design (a copy is the same bytes and says nothing new); what does not decode is kept as it
+    came (it is sealed: a process of the run sent it)."""
+
+    WINDOW = 4096
+    SENDERS = 64  # they hold the key, so they are few; past this, outputs are kept unchecked
+
+    def __init__(self, run: str) -> None:
+        self.run = run
+        self._seen: dict[tuple[str, str], tuple[set[tuple[int, int]], deque[tuple[int, int]], list[tuple[int, int]]]] = {}
+
+    def new(self, payload: bytes) -> bool:
+        from cosim import codec
+        from cosim.dataplane import HELLO
+
+        try:
+            msg = codec.decode("output", payload, self.run)
+        except codec.DecodeError:
+            return True
+        if msg.step == HELLO:
+            return True
+        sender, attempt = (msg.name, msg.instance), (msg.step, msg.iteration)
+        entry = self._seen.get(sender)
+        if entry is None:
+            if len(self._seen) >= self.SENDERS:
+                return True
+            entry = self._seen[sender] = (set(), deque(), [(HELLO, 0)])
+        seen, arrived, floor = entry
+        if attempt <= floor[0] or attempt in seen:
+            return False
+        seen.add(attempt)
+        arrived.append(attempt)
+        if len(arrived) > self.WINDOW:
+            old = arrived.popleft()
+            seen.discard(old)
+            floor[0] = max(floor[0], old)
+        return True
 
 
 class RecordingError(ValueError):
