@@ -273,9 +273,35 @@ def door() -> bool:
     return _on("COSIM_ZENOH_AUTH")
 
 
-def sealing(key: bytes | None) -> bool:
+def _integral(endpoint: str) -> bool:
+    """Whether the bytes of a link on this endpoint are out of reach of a process without root:
+    TLS (``tls/``, ``quic/``), a unix socket, or TCP on loopback."""
+    m = _ENDPOINT.match(endpoint)
+    if m is None:
+        return False
+    proto, where = m.group(1), m.group(2).split("#")[0].split("?")[0]
+    if proto in ("tls", "quic", "unixsock-stream"):
+        return True
+    host = where.rsplit(":", 1)[0].strip("[]").lower()
+    return proto == "tcp" and (host.startswith("127.") or host in ("localhost", "::1"))
+
+
+def _endpoints(conf: zenoh.Config) -> list[str]:
+    """This session's own listen and connect endpoints (a list, or lists per mode)."""
+    data = json.loads(str(conf))
+    found: list[str] = []
+    for part in ("listen", "connect"):
+        eps = (data.get(part) or {}).get("endpoints") or []
+        for group in eps.values() if isinstance(eps, dict) else [eps]:
+            found += [e for e in group if isinstance(e, str)]
+    return found
+
+
+def sealing(key: bytes | None, endpoints: Iterable[str] = ()) -> bool:
     """Whether every message is sealed and every seal required: with a key, unless ``COSIM_SEAL=0``,
-    which is only taken behind the door (``COSIM_ZENOH_AUTH=1``): without both, anyone could speak.
+    which is only taken behind the door (``COSIM_ZENOH_AUTH=1``: without it, anyone could speak)
+    and with every one of this process's ``endpoints`` on TLS or loopback (on a plain link across
+    a network, the seal is what keeps anyone on the path from writing into the run).
     `cosim launch` turns the seal off for the children of a run whose key it made itself: that key
     exists only in them, the door admits no one else, and their links are loopback TCP, which no
     process without root can alter; the seal would guard against no one (docs/protocol.md "Trust")."""
@@ -288,6 +314,11 @@ def sealing(key: bytes | None) -> bool:
         if not door():
             raise ConfigError("COSIM_SEAL = 0 without COSIM_ZENOH_AUTH = 1: expected the door as well (without both, "
                               "any process that reaches the run could speak in it)")
+        exposed = [e for e in endpoints if not _integral(e)]
+        if exposed:
+            raise ConfigError(f"COSIM_SEAL = 0 with the endpoint {exposed[0]!r}: expected every endpoint on TLS (tls/) "
+                              f"or loopback (on a plain link across a network the seal keeps anyone on the path from "
+                              f"writing into the run)")
         return False
     return True
 
@@ -320,7 +351,7 @@ class Bus:
     def __init__(self, run: str, conf: zenoh.Config, key: bytes | None) -> None:
         self.run = check_run_id(run)
         self.secret = key
-        self.sealed = sealing(key)
+        self.sealed = sealing(key, _endpoints(conf))
         self._sealer = auth.Sealer(key) if key is not None and self.sealed else None
         self._opener = auth.Opener(key, self._sealer) if key is not None and self._sealer is not None else None
         self.refused: dict[str, int] = {}  # "<kind> from <name>: <why>" -> count

@@ -131,6 +131,9 @@ def test_compose_overlays_are_valid(overlay: str) -> None:
     if overlay.endswith("tls.yml"):
         assert all(services[n]["environment"]["COSIM_CONNECT"] == "tls/router:7447" for n in ("master", "robot"))
         assert services["router"]["environment"]["COSIM_LISTEN"] == "tls/0.0.0.0:7447"
+        # TLS and the door on every link: the seal is off, as in the TLS run on loopback below
+        assert all(services[n]["environment"]["COSIM_SEAL"] == "0" for n in ("router", "master", "robot", "workpiece"))
+        assert all(services[n]["environment"]["COSIM_ZENOH_AUTH"] == "1" for n in ("master", "robot", "workpiece"))
     else:
         assert services["router"]["image"].startswith("eclipse/zenoh:") and "build" not in services["router"]
         import zenoh  # the official router reads the same configuration schema as the zenoh package
@@ -489,9 +492,10 @@ def test_tls_run_on_loopback(warm: None, tmp_path: Path) -> None:
     certs = make_certificates(tmp_path)
     endpoint = f"tls/127.0.0.1:{free_port()}"
     base = {k: v for k, v in os.environ.items() if not k.startswith("COSIM_") or k == "COSIM_KEY_FILE"}
-    node_env = {**base, "PYTHONUNBUFFERED": "1", "COSIM_RUN": "tls", "COSIM_MODE": "client",
+    door = {"COSIM_ZENOH_AUTH": "1", "COSIM_SEAL": "0"}  # as deploy/compose.tls.yml: TLS and the door, no seal
+    node_env = {**base, **door, "PYTHONUNBUFFERED": "1", "COSIM_RUN": "tls", "COSIM_MODE": "client",
                 "COSIM_CONNECT": endpoint, "COSIM_TLS_CA": str(certs["ca"])}
-    router_env = {**base, "COSIM_LISTEN": endpoint, "COSIM_TLS_CA": str(certs["ca"]),
+    router_env = {**base, **door, "COSIM_LISTEN": endpoint, "COSIM_TLS_CA": str(certs["ca"]),
                   "COSIM_TLS_CERT": str(certs["cert"]), "COSIM_TLS_KEY": str(certs["key"])}
     sets = ("cosim.scheme=jacobi", "cosim.macro_step_s=5e-4")
     out = tmp_path / "out"
@@ -510,6 +514,8 @@ def test_tls_run_on_loopback(warm: None, tmp_path: Path) -> None:
         for name in ("robot", "workpiece"):
             assert procs[name].wait(timeout=20) == 0
         assert_bit_identical(np.load(out / "timeseries.npy"), in_process(tmp_path / "local", *sets))
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["authenticated"] and summary["sealed"] is False and not summary["attacked"]
         # a client that trusts another CA does not get in
         import zenoh
 

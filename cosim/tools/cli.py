@@ -428,7 +428,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     env.setdefault("COSIM_ZENOH_AUTH", "1")  # the door too: launch wires its processes explicitly
     if key is not None and not user_key and env["COSIM_ZENOH_AUTH"].strip().lower() in ("1", "true", "yes"):
         # a key only these children hold, a door that admits no one else, loopback links: a seal on
-        # every message would guard against no one and cost 9-26 % of a step (cosim.transport.sealing)
+        # every message would guard against no one and cost ~7 us a hop (cosim.transport.sealing)
         env.setdefault("COSIM_SEAL", "0")
     # the children get SIGTERM when this process dies, kill -9 included: the master then writes
     # its outputs and summary as for any interrupt, and nothing runs on unsupervised
