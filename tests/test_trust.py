@@ -269,3 +269,23 @@ def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
     assert [(name, why.split(" (")[0]) for name, why in refused] == [
         ("workpiece", "seen before"), ("workpiece", "seen before"),
         ("workpiece", "not from a peer of this run"), ("(not a peer)", "not from a peer of this run")]
+
+
+def test_the_bus_recorder_keeps_each_output_once_whatever_order_the_links_bring_them_in() -> None:
+    from cosim import codec
+    from cosim.tools.recording import _Copies
+    from schemas.messages import Output
+
+    def out(step: int, iteration: int = 0, instance: str = "i1") -> bytes:
+        return codec.encode(Output(run="r", name="robot", instance=instance, step=step, iteration=iteration,
+                                   outputs=[0.0]))
+
+    copies = _Copies("r")
+    # a stranger's copy of a later output ahead of the originals of earlier ones, on a lagging link
+    arrivals = [out(5), out(1), out(2), out(2, 1), out(5), out(1), out(3), out(-1), out(-1), out(1, instance="i2")]
+    assert [copies.new(p) for p in arrivals] == [True, True, True, True, False, False, True, True, True, True]
+    small = _Copies("r")
+    small.WINDOW = 3  # past the window, what is older than all it remembers counts as taken
+    assert [small.new(out(s)) for s in (10, 11, 12, 13, 1, 10, 14)] == [True, True, True, True, False, False, True]
+    assert copies.new(b"not json") and copies.new(codec.encode(Output(run="other", name="robot", instance="i1", step=1,
+                                                                    iteration=0, outputs=[])))

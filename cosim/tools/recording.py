@@ -25,12 +25,13 @@ naming them, and compares a series that is only cut short, with a warning.
 from __future__ import annotations
 
 import contextlib
+import heapq
 import json
 import os
 import threading
 import time
 import warnings
-from collections import Counter, deque
+from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -232,17 +233,17 @@ class _Copies:
     version 2): a copy of one passes it, and whoever takes them must refuse copies. The
     participants do it by order (cosim.dataplane.Outputs: at most one output per peer is in
     flight there). A recorder sees them all, on links that may lag: a stranger's copy of a later
-    output can come before the original of an earlier one, so it remembers the last ``WINDOW``
-    attempts of each sender, and one older than those as taken. The start barrier's hellos repeat
-    by design (a copy is the same bytes and says nothing new); what does not decode is kept as it
-    came (it is sealed: a process of the run sent it)."""
+    output can come before the original of an earlier one. So it remembers each sender's latest
+    ``WINDOW`` attempts, and counts one older than all of those as taken. The start barrier's
+    hellos repeat by design (a copy is the same bytes and says nothing new); what does not decode
+    is kept as it came (it is sealed: a process of the run sent it)."""
 
-    WINDOW = 4096
-    SENDERS = 64  # they hold the key, so they are few; past this, outputs are kept unchecked
+    WINDOW = 16384  # attempts per sender (~1 MB): an original that lags more is lost to its copies
+    SENDERS = 16  # they hold the key, so they are few; past this, outputs are kept unchecked
 
     def __init__(self, run: str) -> None:
         self.run = run
-        self._seen: dict[tuple[str, str], tuple[set[tuple[int, int]], deque[tuple[int, int]], list[tuple[int, int]]]] = {}
+        self._seen: dict[tuple[str, str], tuple[set[int], list[int], list[int]]] = {}
 
     def new(self, payload: bytes) -> bool:
         from cosim import codec
@@ -254,21 +255,20 @@ class _Copies:
             return True
         if msg.step == HELLO:
             return True
-        sender, attempt = (msg.name, msg.instance), (msg.step, msg.iteration)
+        sender, attempt = (msg.name, msg.instance), (msg.step << 24) + min(msg.iteration, (1 << 24) - 1)
         entry = self._seen.get(sender)
         if entry is None:
             if len(self._seen) >= self.SENDERS:
                 return True
-            entry = self._seen[sender] = (set(), deque(), [(HELLO, 0)])
-        seen, arrived, floor = entry
+            entry = self._seen[sender] = (set(), [], [-1])
+        seen, latest, floor = entry  # latest: a heap of the attempts in seen (the oldest on top)
         if attempt <= floor[0] or attempt in seen:
             return False
         seen.add(attempt)
-        arrived.append(attempt)
-        if len(arrived) > self.WINDOW:
-            old = arrived.popleft()
-            seen.discard(old)
-            floor[0] = max(floor[0], old)
+        heapq.heappush(latest, attempt)
+        if len(latest) > self.WINDOW:
+            floor[0] = heapq.heappop(latest)
+            seen.discard(floor[0])
         return True
 
 
