@@ -359,7 +359,9 @@ def assert_bit_identical(a: np.ndarray, b: np.ndarray) -> None:
 def test_compose_topology_in_namespaces_equals_the_local_run(mode: str, hosts: Hosts, warm: None,
                                                              tmp_path: Path) -> None:
     run = f"ns{os.getpid()}"
-    peer = {"COSIM_NODE_LISTEN": "tcp/0.0.0.0:7448"} if mode == "peer" else {}
+    # peer mode wired as docs/deployment.md says: the workpiece connects to the robot as well
+    peer = {"COSIM_NODE_LISTEN": "tcp/0.0.0.0:7448",
+            "COSIM_WORKPIECE_CONNECT": "tcp/router:7447,tcp/robot:7448"} if mode == "peer" else {}
     services = resolved_services(COSIM_RUN=run, COSIM_OUT_DIR=str(tmp_path / "runs"), COSIM_MODE=mode, **peer)
     sets = services["master"]["environment"]["COSIM_SET"]  # the compose file's demo default
     assert sets == "cosim.macro_step_s=2e-4"
