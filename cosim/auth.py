@@ -154,7 +154,7 @@ class _Keyed:
         return base
 
     def mac(self, key_expr: str, header: bytes, payload: bytes) -> bytes:
-        h = (self._bases.get(key_expr) or self.base(key_expr)).copy()
+        h = self.base(key_expr).copy()
         h.update(header)
         h.update(payload)
         return h.digest()  # type: ignore[no-any-return]
@@ -256,7 +256,6 @@ class Opener:
                 slot.next += 1
             return None, due
 
-
     def bare_opener(self) -> Callable[[str, bytes, bytes], bool]:
         """Whether a version-2 seal is the run's over (key expression, payload): for the keys whose
         payloads carry their own origin and order, which the taker checks (cosim.dataplane.Outputs).
@@ -269,6 +268,7 @@ class Opener:
             h.update(payload)
             return equal(seal, prefix + h.digest())
         return verify
+
 
 def fingerprint(key: bytes) -> str:
     """A short public name of a key (logs, summaries): says which key, reveals nothing of it."""

@@ -241,34 +241,42 @@ class _Copies:
     WINDOW = 16384  # attempts per sender (~1 MB): an original that lags more is lost to its copies
     SENDERS = 16  # they hold the key, so they are few; past this, outputs are kept unchecked
 
-    def __init__(self, run: str) -> None:
-        self.run = run
-        self._seen: dict[tuple[str, str], tuple[set[int], list[int], list[int]]] = {}
+    class _Sender:
+        __slots__ = ("seen", "latest", "floor")
 
-    def new(self, payload: bytes) -> bool:
+        def __init__(self) -> None:
+            self.seen: set[int] = set()
+            self.latest: list[int] = []  # a heap of the attempts in seen, the oldest on top
+            self.floor = -1  # this and every attempt before it count as taken
+
+    def __init__(self, run: str) -> None:
         from cosim import codec
         from cosim.dataplane import HELLO
 
+        self.run = run
+        self._decode, self._error, self._hello = codec.decode, codec.DecodeError, HELLO
+        self._senders: dict[tuple[str, str], _Copies._Sender] = {}
+
+    def new(self, payload: bytes) -> bool:
         try:
-            msg = codec.decode("output", payload, self.run)
-        except codec.DecodeError:
+            msg = self._decode("output", payload, self.run)
+        except self._error:
             return True
-        if msg.step == HELLO:
+        if msg.step == self._hello:
             return True
-        sender, attempt = (msg.name, msg.instance), (msg.step << 24) + min(msg.iteration, (1 << 24) - 1)
-        entry = self._seen.get(sender)
-        if entry is None:
-            if len(self._seen) >= self.SENDERS:
+        key, attempt = (msg.name, msg.instance), (msg.step << 24) + min(msg.iteration, (1 << 24) - 1)
+        sender = self._senders.get(key)
+        if sender is None:
+            if len(self._senders) >= self.SENDERS:
                 return True
-            entry = self._seen[sender] = (set(), [], [-1])
-        seen, latest, floor = entry  # latest: a heap of the attempts in seen (the oldest on top)
-        if attempt <= floor[0] or attempt in seen:
+            sender = self._senders[key] = self._Sender()
+        if attempt <= sender.floor or attempt in sender.seen:
             return False
-        seen.add(attempt)
-        heapq.heappush(latest, attempt)
-        if len(latest) > self.WINDOW:
-            floor[0] = heapq.heappop(latest)
-            seen.discard(floor[0])
+        sender.seen.add(attempt)
+        heapq.heappush(sender.latest, attempt)
+        if len(sender.latest) > self.WINDOW:
+            sender.floor = heapq.heappop(sender.latest)
+            sender.seen.discard(sender.floor)
         return True
 
 
