@@ -80,10 +80,12 @@ def overheads(repeats: int, duration: float) -> list[dict[str, float]]:
 def auth_cost(repeats: int, duration: float) -> list[dict]:
     """Per scheme: the distributed macro step of an authenticated run as `cosim launch` makes it
     (a key of its own, the door, no seal: cosim.transport.sealing), of the same with the seal on
-    every message (``COSIM_SEAL=1``, what processes started by hand or in containers do), and of an
-    open one (``COSIM_INSECURE=1``), paper scenario at h = 1e-4 s, recording on.
+    every message (``COSIM_SEAL=1``, what processes started by hand or in containers on plain
+    links do), of the launch way over TLS links (what a run across hosts with TLS and the door
+    pays, deploy/compose.tls.yml), and of an open one (``COSIM_INSECURE=1``), paper scenario at
+    h = 1e-4 s, recording on.
 
-    The three kinds run back to back in rounds, in an order shuffled for each round (a fixed order
+    The kinds run back to back in rounds, in an order shuffled for each round (a fixed order
     lets the VM's drift within a round pose as a cost). A kind's cost is the median over rounds of
     its ratio to the open run of the same round, with the 10th-90th percentile of a bootstrap of
     that median as the interval the noise leaves."""
@@ -91,8 +93,11 @@ def auth_cost(repeats: int, duration: float) -> list[dict]:
 
     rng = random.Random(11)
     rows = []
-    saved = {k: os.environ.pop(k) for k in ("COSIM_KEY_FILE", "COSIM_INSECURE", "COSIM_SEAL") if k in os.environ}
-    settings = {"open": {"COSIM_INSECURE": "1"}, "authenticated": {}, "sealed": {"COSIM_SEAL": "1"}}
+    names = ("COSIM_KEY_FILE", "COSIM_INSECURE", "COSIM_SEAL", *TLS_VARS)
+    saved = {k: os.environ.pop(k) for k in names if k in os.environ}
+    certs = tempfile.TemporaryDirectory()
+    settings = {"open": {"COSIM_INSECURE": "1"}, "authenticated": {}, "sealed": {"COSIM_SEAL": "1"},
+                "tls": certificates(Path(certs.name))}
     try:
         for scheme in ("jacobi", "iterative"):
             times: dict[str, list[float]] = {k: [] for k in settings}
@@ -115,17 +120,39 @@ def auth_cost(repeats: int, duration: float) -> list[dict]:
             row = {"scheme": scheme, "runs_us": times, "cpu_us": cpu, "orders": orders, "median_us": med,
                    "median_cpu_us": {k: statistics.median(v) for k, v in cpu.items()}}
             for series, tag in ((times, ""), (cpu, "cpu_")):
-                for kind, key in (("authenticated", "cost"), ("sealed", "sealed_cost")):
+                for kind, _, key in AUTH_KINDS:
                     ratios = [a / o for a, o in zip(series[kind], series["open"], strict=True)]
                     boot = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(2000))
                     row[f"{tag}{key}_pct"] = 100 * (statistics.median(ratios) - 1)
                     row[f"{tag}{key}_interval_pct"] = [100 * (boot[200] - 1), 100 * (boot[1799] - 1)]
             rows.append(row)
     finally:
-        for k in ("COSIM_INSECURE", "COSIM_SEAL"):
+        for k in names:
             os.environ.pop(k, None)
         os.environ.update(saved)
+        certs.cleanup()
     return rows
+
+
+TLS_VARS = ("COSIM_TLS_CA", "COSIM_TLS_CERT", "COSIM_TLS_KEY")
+AUTH_KINDS = (("authenticated", "", "cost"), ("tls", "over TLS ", "tls_cost"), ("sealed", "sealed ", "sealed_cost"))
+
+
+def certificates(d: Path) -> dict[str, str]:
+    """A CA and a certificate it signs for 127.0.0.1, made by the commands docs/deployment.md
+    gives ("TLS"), as the COSIM_TLS_* settings of every process (with them `cosim launch` wires
+    its processes over TLS: what a run across hosts pays for TLS, on loopback)."""
+    def run(*cmd: str) -> None:
+        subprocess.run(cmd, cwd=d, check=True, capture_output=True, timeout=60)
+
+    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes")
+    run("openssl", "req", "-x509", *ec, "-days", "2", "-subj", "/CN=cosim CA", "-keyout", "ca.key", "-out", "ca.pem")
+    run("openssl", "req", *ec, "-subj", "/CN=router", "-keyout", "router.key", "-out", "router.csr")
+    (d / "san.cnf").write_text("subjectAltName=DNS:router,DNS:localhost,IP:127.0.0.1\n"
+                               "extendedKeyUsage=serverAuth,clientAuth\n")
+    run("openssl", "x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+        "-days", "2", "-extfile", "san.cnf", "-out", "router.pem")
+    return dict(zip(TLS_VARS, (str(d / "ca.pem"), str(d / "router.pem"), str(d / "router.key")), strict=True))
 
 
 def seal_per_hop(rounds: int) -> None:
@@ -320,16 +347,18 @@ def table(res: dict) -> str:
     if res.get("auth"):
         lines += ["", "Authentication (`docs/protocol.md` \"Trust\"), per macro step against an open run "
                       "(`COSIM_INSECURE=1`), interleaved, paper scenario at 1e-4 s for 2 s: as `cosim launch` runs "
-                      "(its own key, the door, no per-message seal) and with the seal on every message "
-                      "(`COSIM_SEAL=1`, as processes started by hand and containers run): "
+                      "(its own key, the door, no per-message seal), the same over TLS links (`COSIM_TLS_*`: "
+                      "what a run across hosts with TLS and the door pays, `deploy/compose.tls.yml`) and with the "
+                      "seal on every message (`COSIM_SEAL=1`, as processes on plain links across hosts run): "
                       + f"{len(res['auth'][0]['runs_us']['open'])} rounds in shuffled order, median of the "
                       "per-round ratios to the open run (10th-90th percentile of its bootstrap): "
-                      + "; ".join(f"{a['scheme']} {a['median_us']['authenticated']:.0f} us ({_pct(a, 'cost')}) and "
-                                  f"{a['median_us']['sealed']:.0f} us sealed ({_pct(a, 'sealed_cost')}) against "
-                                  f"{a['median_us']['open']:.0f} us open; CPU of all processes per step "
-                                  f"{a['median_cpu_us']['authenticated']:.0f} us ({_pct(a, 'cpu_cost')}) and "
-                                  f"{a['median_cpu_us']['sealed']:.0f} us sealed ({_pct(a, 'cpu_sealed_cost')}) against "
-                                  f"{a['median_cpu_us']['open']:.0f} us" for a in res["auth"] if "median_cpu_us" in a)]
+                      + "; ".join(f"{a['scheme']} " + ", ".join(
+                          f"{a['median_us'][kind]:.0f} us {label}({_pct(a, cost)})"
+                          for kind, label, cost in AUTH_KINDS if kind in a["median_us"])
+                          + f" against {a['median_us']['open']:.0f} us open; CPU of all processes per step "
+                          + ", ".join(f"{a['median_cpu_us'][kind]:.0f} us {label}({_pct(a, 'cpu_' + cost)})"
+                                      for kind, label, cost in AUTH_KINDS if kind in a["median_cpu_us"])
+                          + f" against {a['median_cpu_us']['open']:.0f} us" for a in res["auth"] if "median_cpu_us" in a)]
     seal = ROOT / "bench" / "results" / "seal.json"
     if res.get("auth") and seal.exists():
         sj = json.loads(seal.read_text(encoding="utf-8"))

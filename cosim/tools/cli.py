@@ -406,7 +406,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
     user_key = bool(os.environ.get("COSIM_KEY_FILE", "").strip())
     key = auth.load() if user_key else None if insecure else auth.new_key()
     run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    # with a certificate (COSIM_TLS_CERT/KEY, COSIM_TLS_CA) every link is TLS, as across hosts
+    proto = "tls" if os.environ.get("COSIM_TLS_CERT", "").strip() else "tcp"
+    endpoint = f"{proto}/127.0.0.1:{free_port()}"
     out = Path(args.out)
     prepare_out(out, args.force)
     _writable(out)
@@ -454,7 +456,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         procs["master"] = spawn(master_cmd)
         wired = [endpoint]
         for role in sc.participants:
-            own = f"tcp/127.0.0.1:{free_port()}"
+            own = f"{proto}/127.0.0.1:{free_port()}"
             with open(logs / f"{role}.log", "wb") as log_file:
                 procs[role] = spawn([sys.executable, "-m", node_module(role), "--run", run, "--listen", own,
                                      *(x for ep in wired for x in ("--connect", ep))],
