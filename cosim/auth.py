@@ -6,8 +6,7 @@ over all of these, the key expression and the payload: keyed BLAKE2b with a 128-
 a MAC by construction, and 1 us a message here against 5.5 us for HMAC-SHA256 in Python). A receiver opens
 the seal before anything else sees the message (the algorithm, the recorder's tap, a queue), and
 refuses a message without one, with a bad MAC, older or newer than ``WINDOW_S``, or whose sequence
-number is not above the last one seen from that sender on that key (a replay). The data plane's
-outputs carry the MAC alone, at the end of the payload (``bare_sealer``). Liveliness tokens
+number is not above the last one seen from that sender on that key (a replay). Liveliness tokens
 carry no payload, so their key carries the MAC instead (``.../alive/<instance>/<tag>``).
 
 The same secret also derives the Zenoh user/password of the run's sessions (``zenoh_credentials``):
@@ -44,10 +43,12 @@ _VERSION = 1
 SEAL_BYTES = _HEADER.size + MAC_BYTES
 # The data plane's outputs carry their own order and origin (run, sender, instance, step and
 # iteration in the payload, checked by cosim.dataplane.Outputs, which refuses any that is not
-# after the last one it took from that sender), so their seal is the MAC alone ("version 2", a MAC
-# domain of its own: a version-1 seal can never pass for one), appended to the payload rather
-# than in an attachment. It saves the header, the sequence bookkeeping and Zenoh's attachment on
-# every hop of the critical path (bench/bench_seal.py).
+# after the last one it took from that sender), so their seal is the MAC alone: version 2, its own
+# MAC domain (a version-1 seal can never pass for one). It saves the header and the sequence
+# bookkeeping on every hop of the critical path (bench/bench_seal.py).
+_BARE = 2
+BARE_SEAL_BYTES = 1 + MAC_BYTES
+_BARE_PREFIX = bytes([_BARE])
 ORDERED_SUFFIX = "/output"  # the keys whose payloads carry their own origin and order (the data plane's outputs)
 
 
@@ -175,14 +176,13 @@ class Sealer:
 
     def bare_sealer(self, key_expr: str) -> Callable[[bytes], bytes]:
         """The MAC-only seal (version 2) for one key whose payloads carry their own order and
-        origin (the data plane's outputs): the payload with its MAC appended, put without an
-        attachment. Whoever takes them must refuse one not after the last."""
-        copy = self._bare.base(key_expr).copy
+        origin (the data plane's outputs): whoever takes them must refuse one not after the last."""
+        copy, prefix = self._bare.base(key_expr).copy, _BARE_PREFIX
 
         def seal(payload: bytes) -> bytes:
             h = copy()
             h.update(payload)
-            return payload + h.digest()  # type: ignore[no-any-return]
+            return prefix + h.digest()  # type: ignore[no-any-return]
         return seal
 
 
@@ -214,12 +214,13 @@ class Opener:
     def open(self, key_expr: str, payload: bytes, seal: bytes | None) -> tuple[str | None, list[bytes]]:
         """(None, the payloads now due, in order) if the message is the run's own, else (why it is refused, [])."""
         if seal is None:
-            if not key_expr.endswith(ORDERED_SUFFIX):  # only the outputs' keys take the MAC at the payload's end
-                return "no seal (sent without the run key)", []
-            body = self._verify(key_expr, payload)  # their order is the taker's to check (cosim record)
-            if body is None:
-                return "bad MAC (not sealed with the run key, or altered)", []
-            return None, [body]
+            return "no seal (sent without the run key)", []
+        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # only the outputs' keys take one
+            if not key_expr.endswith(ORDERED_SUFFIX):
+                return "an output's seal (version 2) on a key that takes none", []
+            if self._verify(key_expr, payload, seal):  # their order is the taker's to check (cosim record)
+                return None, [payload]
+            return "bad MAC (not sealed with the run key, or altered)", []
         if len(seal) != SEAL_BYTES:
             return "malformed seal", []
         header, mac = seal[:_HEADER.size], seal[_HEADER.size:]
@@ -255,19 +256,17 @@ class Opener:
                 slot.next += 1
             return None, due
 
-    def bare_opener(self) -> Callable[[str, bytes], bytes | None]:
-        """The payload without its version-2 seal if that is the run's over (key expression,
-        payload), else None: for the keys whose payloads carry their own origin and order, which
-        the taker checks (cosim.dataplane.Outputs). Those keys take no other seal on the data
-        plane's receiver (cosim.transport), and no key but theirs (``ORDERED_SUFFIX``) takes this
-        one anywhere (:meth:`open`)."""
-        base, equal, n = self._bare.base, hmac.compare_digest, MAC_BYTES
+    def bare_opener(self) -> Callable[[str, bytes, bytes], bool]:
+        """Whether a version-2 seal is the run's over (key expression, payload): for the keys whose
+        payloads carry their own origin and order, which the taker checks (cosim.dataplane.Outputs).
+        Those keys take no other seal on the data plane's receiver (cosim.transport), and no key
+        but theirs (``ORDERED_SUFFIX``) takes this one anywhere (:meth:`open`)."""
+        base, prefix, equal = self._bare.base, _BARE_PREFIX, hmac.compare_digest
 
-        def verify(key_expr: str, data: bytes) -> bytes | None:
-            body = data[:-n]
+        def verify(key_expr: str, payload: bytes, seal: bytes) -> bool:
             h = base(key_expr).copy()
-            h.update(body)
-            return body if equal(data[-n:], h.digest()) else None  # a short one: no key makes its MAC
+            h.update(payload)
+            return equal(seal, prefix + h.digest())
         return verify
 
 

@@ -408,10 +408,10 @@ class Bus:
             return [payload.to_bytes()]
         att = sample.attachment
         key = str(sample.key_expr)
-        if att is None and not key.endswith(auth.ORDERED_SUFFIX):  # refused before a copy: a flood costs no memory
+        if att is None:  # refused before its payload is copied: a flood costs no memory
             self.refuse(key, "no seal (sent without the run key)")
             return []
-        why, due = self._opener.open(key, payload.to_bytes(), None if att is None else att.to_bytes())
+        why, due = self._opener.open(key, payload.to_bytes(), att.to_bytes())
         if why is not None:
             self.refuse(key, why)
         return due
@@ -451,7 +451,7 @@ class Bus:
             seal = self._sealer.bare_sealer(key)
 
             def send(payload: bytes) -> None:
-                put(seal(payload))
+                put(payload, attachment=seal(payload))
         else:
             general = self._sealer.seal
 
@@ -484,14 +484,14 @@ class Bus:
         verify, refuse = self._opener.bare_opener(), self.refuse
 
         def accept(sample: Any) -> tuple[bytes, ...]:
-            payload = sample.payload
-            if len(payload) > MAX_MESSAGE_BYTES:  # refused before a copy: a flood costs no memory
-                refuse(str(sample.key_expr), f"{len(payload)} bytes, more than {MAX_MESSAGE_BYTES}")
+            payload, att = sample.payload, sample.attachment
+            if att is None or len(payload) > MAX_MESSAGE_BYTES:  # refused before a copy: a flood costs no memory
+                refuse(str(sample.key_expr), "no seal (sent without the run key)" if att is None
+                       else f"{len(payload)} bytes, more than {MAX_MESSAGE_BYTES}")
                 return ()
-            key = str(sample.key_expr)
-            body = verify(key, payload.to_bytes())
-            if body is not None:
-                return (body,)
+            data, key = payload.to_bytes(), str(sample.key_expr)
+            if verify(key, data, att.to_bytes()):
+                return (data,)
             refuse(key, "bad MAC (not sealed with the run key, or altered)")
             return ()
         return accept

@@ -19,6 +19,7 @@ Namespaces need root (CAP_NET_ADMIN); without it those tests skip and say why.
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import importlib.util
 import ipaddress
@@ -540,6 +541,66 @@ def test_tls_run_on_loopback(warm: None, tmp_path: Path) -> None:
             proc.wait(timeout=10)
             if proc.stdout:
                 proc.stdout.close()
+
+
+def _listening_ports(pid: int) -> set[int]:
+    """TCP ports process ``pid`` listens on (its sockets in /proc/net/tcp*, state LISTEN)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        with contextlib.suppress(OSError):
+            target = os.readlink(fd)
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    ports = set()
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:
+                ports.add(int(f[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
+def test_launch_over_tls_listens_on_tls_only(warm: None, tmp_path: Path) -> None:
+    """With a certificate in COSIM_TLS_*, `cosim launch` wires its three processes over TLS, as a
+    run across hosts would be: every port they listen on is a tls/ endpoint of theirs, and the
+    run is the in-process one, bit for bit (the seal off: TLS, the door and a key of its own)."""
+    certs = make_certificates(tmp_path)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COSIM_")}
+    env |= {"COSIM_TLS_CA": str(certs["ca"]), "COSIM_TLS_CERT": str(certs["cert"]), "COSIM_TLS_KEY": str(certs["key"]),
+            "PYTHONUNBUFFERED": "1"}
+    sets = ("cosim.scheme=jacobi", "cosim.macro_step_s=5e-4", "scenario.duration_s=0.3")
+    out = tmp_path / "out"
+    cmd = [PY, "-m", "cosim.cli", "launch", str(ROOT / "scenarios/short.toml"), "--out", str(out), "--quiet",
+           *(x for kv in sets for x in ("--set", kv))]
+    launch = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    seen: dict[int, tuple[set[int], set[int]]] = {}  # child pid -> (ports it listens on, its tls/ ports)
+    try:
+        deadline = time.monotonic() + 120
+        while launch.poll() is None and time.monotonic() < deadline:
+            for stat in Path("/proc").glob("[0-9]*/stat"):
+                with contextlib.suppress(OSError, ValueError, IndexError):
+                    pid = int(stat.parent.name)
+                    if int(stat.read_text().rsplit(")", 1)[1].split()[1]) != launch.pid:
+                        continue
+                    argv = (stat.parent / "cmdline").read_bytes().split(b"\0")
+                    tls = {int(a.decode().rsplit(":", 1)[1]) for a in argv if a.startswith(b"tls/")}
+                    ports = _listening_ports(pid)
+                    if ports:
+                        seen[pid] = (ports, tls)
+            time.sleep(0.05)
+        text = launch.communicate(timeout=30)[0].decode()
+    finally:
+        if launch.poll() is None:
+            os.killpg(launch.pid, signal.SIGKILL)
+            launch.wait(timeout=10)
+    assert launch.returncode == 0, text[-2000:]
+    assert " on tls/127.0.0.1:" in text, text
+    assert len(seen) >= 3, seen  # master, robot and workpiece, each seen listening
+    for pid, (ports, tls) in seen.items():
+        assert tls and ports <= tls, f"pid {pid} listens on {sorted(ports)}, its tls/ endpoints are {sorted(tls)}"
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "ok" and summary["authenticated"] and summary["sealed"] is False
+    assert_bit_identical(np.load(out / "timeseries.npy"), in_process(tmp_path / "local", *sets))
 
 
 def test_mutual_tls_lets_in_only_a_node_with_a_certificate(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -223,25 +223,24 @@ def test_an_output_seal_opens_only_its_own_key_and_payload_and_no_other_seal_pas
     sealer, opener = auth.Sealer(key), auth.Opener(key, auth.Sealer(key))
     verify = opener.bare_opener()
     ke, payload = "cosim/r/robot/output", b'{"step":3}'
-    sealed = sealer.bare_sealer(ke)(payload)
-    assert sealed[:len(payload)] == payload and len(sealed) == len(payload) + auth.MAC_BYTES  # the MAC at its end
-    assert verify(ke, sealed) == payload
-    assert verify("cosim/r/workpiece/output", sealed) is None  # another key
-    assert verify(ke, b" " + sealed) is None and verify(ke, sealed[:3] + b"4" + sealed[4:]) is None  # altered
-    assert verify(ke, auth.Sealer(auth.new_key()).bare_sealer(ke)(payload)) is None  # another run's key
-    assert verify(ke, sealed[:-1]) is None and verify(ke, b"") is None and verify(ke, payload) is None  # cut, bare
+    bare = sealer.bare_sealer(ke)(payload)
+    assert len(bare) == auth.BARE_SEAL_BYTES and verify(ke, payload, bare)
+    assert not verify("cosim/r/workpiece/output", payload, bare)  # another key
+    assert not verify(ke, payload + b" ", bare)  # altered
+    assert not verify(ke, payload, auth.Sealer(auth.new_key()).bare_sealer(ke)(payload))  # another run's key
+    assert not verify(ke, payload, bare[:-1]) and not verify(ke, payload, b"")  # cut
     # a version-1 seal's MAC re-dressed as a version-2 one over header + payload: another domain, refused
     general = sealer.seal(ke, payload)
     header, mac = general[:-auth.MAC_BYTES], general[-auth.MAC_BYTES:]
-    assert verify(ke, header + payload + mac) is None and verify(ke, payload + mac) is None
+    assert not verify(ke, header + payload, b"\x02" + mac)
+    assert not verify(ke, payload, general)  # keys of ordered payloads take no other seal
     # and no other key takes an output's seal: replayed on a grant's key, it is refused there
-    grant = "cosim/r/master/grant"
-    assert opener.open(grant, sealer.bare_sealer(grant)(payload), None)[0].startswith("no seal")
+    assert opener.open("cosim/r/master/grant", payload, sealer.bare_sealer("cosim/r/master/grant")(payload))[0] \
+        .startswith("an output's seal")
     assert opener.open(ke, payload, general) == (None, [payload])  # the general seal opens on the general path
     # where observers take outputs (cosim record): the MAC alone, the copies are theirs to refuse
-    assert opener.open(ke, sealed, None) == (None, [payload])
-    assert opener.open(ke, b" " + sealed, None)[0].startswith("bad MAC")
-    assert opener.open(ke, payload, None)[0].startswith("bad MAC")  # unsealed on an output's key
+    assert opener.open(ke, payload, bare) == (None, [payload])
+    assert opener.open(ke, payload + b" ", bare)[0].startswith("bad MAC")
 
 
 def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
