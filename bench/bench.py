@@ -216,6 +216,13 @@ def schemes_vs_floor(reps: int, duration: float, n_floor: int) -> dict:
     return {"floor_us_per_step": floor_us, "rows": rows, "floor_runs": floors}
 
 
+def _merged(command: str, clause: str) -> str:
+    """``command`` with ``clause`` ("; <what> re-measured with ... on DAY") in place of an earlier
+    clause about the same part."""
+    head = clause.removeprefix("; ").split(" with ")[0]
+    return "; ".join(c for c in command.split("; ") if not c.startswith(head)) + clause
+
+
 def remeasure(out: Path, part: str, measure: Callable[[], object], note: Callable[[str], str],
               replace: bool = False, lowlatency: bool = True) -> int:
     """One part of an existing results file measured again; its command says so (``note`` of the
@@ -226,7 +233,7 @@ def remeasure(out: Path, part: str, measure: Callable[[], object], note: Callabl
     res[part] = measure()
     res[f"{part}_date"] = datetime.now(UTC).isoformat()
     day = res[f"{part}_date"][:10]
-    res["command"] = note(day) if replace else res["command"] + note(day)
+    res["command"] = note(day) if replace else _merged(res["command"], note(day))
     res["markdown"] = table(res)
     print(res["markdown"])
     out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
