@@ -240,8 +240,10 @@ def run(sc: Scenario, out_dir: str | Path, progress: Callable[[int, int], None] 
                 pending.not_converged += not stats.converged
                 n += 1
                 if n == chunk or (n % 64 == 0 and time.perf_counter() - last > flush_s):
-                    flush(n)
-                    n = 0
+                    # n back to 0 before the write: a signal deferred during it is raised at its end,
+                    # and the handler below must not write those rows a second time
+                    full, n = n, 0
+                    flush(full)
                     last = time.perf_counter()
                     if progress is not None:
                         progress(done, total)

@@ -242,3 +242,40 @@ def test_recover_fits_a_header_that_promises_more_rows(tmp_path: Path) -> None:
     assert np.array_equal(np.load(tmp_path / timeseries.FILENAME), rows)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["status"] == "killed" and summary["rows"] == 10 and "9 of 45000 steps" in summary["reason"]
+
+
+SIGNAL_IN_A_WRITE = '''
+import os, signal, sys
+import numpy as np
+from cosim import interrupts, scenario, timeseries
+from master_node import harness
+
+calls = [0]
+write = timeseries.TimeSeriesWriter.write
+def write_then_signal(self, rows):
+    write(self, rows)
+    calls[0] += 1
+    if calls[0] == 4:  # the initial row, then a block of rows and its iterations, then the next block
+        os.kill(os.getpid(), signal.SIGINT)  # arrives while the write's signals are deferred
+timeseries.TimeSeriesWriter.write = write_then_signal
+interrupts.install()
+tally = harness.Tally()
+sc = scenario.load(sys.argv[1], ["scenario.duration_s=0.05", "cosim.scheme=jacobi", "cosim.macro_step_s=1e-4"])
+try:
+    harness.run(sc, sys.argv[2], chunk=64, tally=tally)
+except KeyboardInterrupt:
+    print(tally.macro_steps)
+'''
+
+
+def test_a_signal_during_a_write_keeps_each_row_once(tmp_path: Path) -> None:
+    """A signal that arrives while a block of rows is being written is raised when the write is
+    done: the rows already written are not written again on the way out."""
+    out = tmp_path / "out"
+    done = subprocess.run([PY, "-c", SIGNAL_IN_A_WRITE, str(SHORT), str(out)], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)
+    assert done.returncode == 0 and "Traceback" not in done.stderr, done.stderr[-2000:]
+    steps = int(done.stdout.split()[-1])
+    ts, its = np.load(out / timeseries.FILENAME), np.load(out / "iterations.npy")
+    assert steps == 128 and len(ts) == steps + 1 and len(its) == steps, (steps, len(ts), len(its))
+    assert np.all(np.diff(ts["t_s"]) > 0) and np.all(np.diff(its["t_s"]) > 0)
