@@ -39,6 +39,14 @@ FLUSH_AGE_S = 0.05  # a block of records goes to the master at least this often:
 # stepping loop waits too, as the put itself made it wait before: memory stays bounded.
 OUTBOX_BLOCKS = 64
 HELLO = -1  # the step index of the data plane's start barrier
+# A participant that has waited this long for a peer's output sends its own latest output again.
+# Each receives on a ring (cosim.transport.Receiver) that drops its oldest sample when full, so a
+# flood on the outputs' key (a stranger's, with the door open: its copies pass no check before the
+# ring) can push a genuine output out; both participants would then wait for each other until the
+# step timeout. Whichever output was lost is the latest its sender made (it has been waiting
+# since), so sending it again heals the run; the receiver takes an exact repeat of the attempt it
+# took last as nothing (``Outputs.repeats``).
+RESEND_S = 0.25
 
 
 def barrier_timeout(step_timeout_s: float) -> float:
@@ -160,6 +168,7 @@ class Outputs:
         # order, so one not after it is a copy (their seal is the MAC alone: cosim.auth, version 2)
         self.last: dict[str, tuple[int, int]] = {}
         self.hellos: dict[str, int] = {}  # peer -> highest hello flag heard (see Stepper.barrier)
+        self.repeats = 0  # outputs of the attempt last taken from their sender, sent again (RESEND_S)
         self._decode = msgspec.json.Decoder(Output).decode
 
     def expect(self, name: str, instance: str) -> None:
@@ -193,7 +202,10 @@ class Outputs:
                     return msg
                 continue
             attempt = (msg.step, msg.iteration)
-            if attempt <= self.last[msg.name]:
+            if attempt == self.last[msg.name]:  # sent again by a peer that waited (or a copy): nothing new
+                self.repeats += 1
+                continue
+            if attempt < self.last[msg.name]:
                 self.refuse(msg.name, f"seen before (a replay of step {msg.step} iteration {msg.iteration})")
                 continue
             self.last[msg.name] = attempt
@@ -211,7 +223,8 @@ class Peer(Participant):
 
     def __init__(self, name: str, instance: str, inputs: tuple[Port, ...], outputs: tuple[Port, ...],
                  y0: np.ndarray, micro_step: float, arrivals: Outputs, timeout_s: float, control: Control,
-                 reject: Callable[[str], None]) -> None:
+                 reject: Callable[[str], None], resend: Callable[[], None] = lambda: None) -> None:
+        """``resend``: this process's latest output sent again, while a wait goes past RESEND_S."""
         self.name, self.instance, self.inputs, self.outputs = name, instance, inputs, outputs
         self.micro_step = micro_step
         self.y0 = y0
@@ -219,6 +232,7 @@ class Peer(Participant):
         self.timeout = timeout_s
         self.control = control
         self.reject = reject
+        self.resend = resend
         self.at = _Attempts()
         self.size = len(y0)
         arrivals.expect(name, instance)
@@ -244,7 +258,10 @@ class Peer(Participant):
         want = (at.macro, at.iteration)
         deadline = time.monotonic() + self.timeout
         while True:
-            msg = self.arrivals.next(self.name, deadline, self._interrupted)
+            msg = self.arrivals.next(self.name, min(deadline, time.monotonic() + RESEND_S), self._interrupted)
+            if msg is None and time.monotonic() < deadline and not self._interrupted():
+                self.resend()
+                continue
             if msg is None:
                 if self.control.ended:
                     raise Ended()
@@ -292,20 +309,29 @@ class Stepper:
         self.buffer = RecordBuffer(bus.run, model.name, instance, sum(p.size for p in model.inputs),
                                    sum(p.size for p in model.outputs), len(model.columns), max(1, start.batch))
         self.oldest = 0.0
+        send_output = bus.sender(model.name, "output", ordered=True)
+        latest = [b""]  # the output this process put last (RESEND_S)
+
+        def send_kept(payload: bytes) -> None:
+            latest[0] = payload
+            send_output(payload)
+
+        def resend() -> None:
+            if latest[0]:
+                send_output(latest[0])
         members: list[Participant] = []
         for info in start.participants:
             y0 = np.asarray(info.y0, dtype=np.float64)
             if info.name == model.name:
-                members.append(Local(model, y0, bus.sender(model.name, "output", ordered=True), bus.run, instance,
-                                     self.buffer, stats))  # the same publisher as the hellos (one order)
+                members.append(Local(model, y0, send_kept, bus.run, instance, self.buffer,
+                                     stats))  # the same publisher as the hellos (one order)
             else:
                 ports = codec.participant_ports(info.inputs), codec.participant_ports(info.outputs)
                 members.append(Peer(info.name, info.instance, *ports, y0, model.micro_step, arrivals,
-                                    start.step_timeout_s, control, reject))
+                                    start.step_timeout_s, control, reject, resend))
                 bus.watch_liveliness(bus.key(info.name, f"alive/{info.instance}"),
                                      lambda key, alive: None if alive else control.lost.add(key.rsplit("/", 1)[-1]))
         self.arrivals = arrivals
-        send_output = bus.sender(model.name, "output", ordered=True)
         encode = msgspec.json.Encoder().encode
         self.send_hello = lambda flag: send_output(encode(Output(run=bus.run, name=model.name, instance=instance,
                                                                  step=HELLO, iteration=flag, outputs=[])))
@@ -413,6 +439,9 @@ class Stepper:
         finally:
             self.flush()
             self._drain()
+            if self.arrivals.repeats:
+                self.log.info("%d outputs of an attempt already taken came again (sent again by a peer that waited "
+                              "%g s, or copies)", self.arrivals.repeats, RESEND_S)
 
 
-__all__ = ["Stepper", "Local", "Peer", "Control", "PeerLostError", "Ended", "FLUSH_AGE_S"]
+__all__ = ["Stepper", "Local", "Peer", "Control", "PeerLostError", "Ended", "FLUSH_AGE_S", "RESEND_S"]

@@ -244,8 +244,9 @@ def test_an_output_seal_opens_only_its_own_key_and_payload_and_no_other_seal_pas
 
 
 def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
-    """The version-2 seal leaves replays to the data plane: an attempt not after the last one taken
-    from that sender, or from an instance not of this run, is refused (counted), never taken."""
+    """The version-2 seal leaves replays to the data plane: an attempt before the last one taken
+    from that sender, or from an instance not of this run, is refused (counted), never taken; the
+    last one again is a repeat (counted apart), never taken twice."""
     import msgspec
 
     from cosim.dataplane import Outputs
@@ -266,8 +267,11 @@ def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
     outputs.expect("workpiece", "w1")
     taken = [outputs.next("workpiece", time.monotonic() + 1, lambda: False) for _ in range(3)]
     assert [(m.step, m.iteration) for m in taken if m is not None] == [(0, 0), (0, 1), (1, 0)]
+    # the second (0, 0) repeats the attempt last taken (a peer that waited sends its latest again,
+    # cosim.dataplane.RESEND_S): nothing new, not refused; the third comes after (0, 1): refused
+    assert outputs.repeats == 1
     assert [(name, why.split(" (")[0]) for name, why in refused] == [
-        ("workpiece", "seen before"), ("workpiece", "seen before"),
+        ("workpiece", "seen before"),
         ("workpiece", "not from a peer of this run"), ("(not a peer)", "not from a peer of this run")]
 
 
