@@ -189,15 +189,10 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     # Keep retrying a connect endpoint that is not up yet instead of failing at open.
     conf.insert_json5("connect/exit_on_failure", "false")
     conf.insert_json5("connect/timeout_ms", "-1")
-    # Zenoh's open waits for scouting/delay (500 ms) whenever a connect endpoint is not up yet, and
-    # retries it after 1 s: at a launch the master is still importing when its participants open,
-    # so both paid ~0.5 s before their first message, every time. The protocol does not need the
-    # wait (announces repeat until answered; the data plane's start barrier waits for each link):
-    # no wait, and retries from 50 ms. `cosim launch`, whole command minus stepping, 6 interleaved
-    # pairs (0.5 s of the paper scenario, jacobi): median 2.1 s before, 1.67 s after.
-    conf.insert_json5("scouting/delay", "0")
-    conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 1000,
-                                                   "period_increase_factor": 2}))
+    # Zenoh's default scouting/delay (500 ms) and connect retries (from 1 s) stay: without the
+    # wait and with retries from 50 ms (commit 992e398, a launch 0.45 s shorter), the peer-mode
+    # namespace test (tests/test_deploy.py) twice found robot and workpiece never announcing
+    # through the router within 60 s, a failure not seen before that change.
     # every put carries its publisher's clock: recorders use it as the publish time
     conf.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
     conf.insert_json5("transport/link/tx/lease", str(int(DEFAULT_LEASE_S * 1000)))
