@@ -29,17 +29,17 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import textwrap
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+
+from turn_profile import launch_with_site  # noqa: E402
 
 SITE = textwrap.dedent('''
     import importlib.abc, importlib.util, os, sys, time
@@ -95,7 +95,7 @@ SITE = textwrap.dedent('''
             try:
                 return run(self)
             finally:
-                np.save(os.path.join(os.environ["GAPS_DIR"], f"{self.buffer.name}.npy"), buf[:n[0]])
+                np.save(os.path.join(os.environ["COSIM_TURN_DIR"], f"{self.buffer.name}.npy"), buf[:n[0]])
         dp.Stepper.run = stepper_run
         if v == "inline-flush":
             class _NoThread:
@@ -128,25 +128,15 @@ def gaps(stamps: np.ndarray) -> dict[str, object]:
 
 
 def launch(scheme: str, seconds: float, variant: str) -> dict[str, object]:
-    with tempfile.TemporaryDirectory() as tmp:
-        site = Path(tmp) / "site"
-        site.mkdir()
-        (site / "sitecustomize.py").write_text(SITE)
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), str(ROOT), os.environ.get("PYTHONPATH", "")]),
-                   GAPS_DIR=tmp, GAPS_VARIANT="" if variant == "plain" else variant)
-        out = Path(tmp) / "run"
-        subprocess.run([sys.executable, "-m", "cosim.cli", "launch", str(ROOT / "scenarios" / "paper.toml"), "--out",
-                        str(out), "--quiet", "--set", f"cosim.scheme={scheme}", "--set", "cosim.macro_step_s=1e-4",
-                        "--set", f"scenario.duration_s={seconds}"], env=env, check=True, stdout=subprocess.DEVNULL,
-                       stderr=subprocess.DEVNULL, timeout=900)
-        summary = json.loads((out / "summary.json").read_text())
+    def read(tmp: Path, summary: dict) -> dict[str, object]:
         if summary["status"] != "ok":
             raise SystemExit(f"turn_gaps: the {variant} run ended {summary['status']}: {summary.get('reason')}")
         row: dict[str, object] = {"variant": variant, "per_step_us": 1e6 * summary["wall_time_s"] / (summary["rows"] - 1),
                                   "master_cpu_s": summary.get("master_cpu_s")}
         for name in ("robot", "workpiece"):
-            row[name] = gaps(np.load(Path(tmp) / f"{name}.npy"))
-    return row
+            row[name] = gaps(np.load(tmp / f"{name}.npy"))
+        return row
+    return launch_with_site(SITE, scheme, 1e-4, seconds, read, GAPS_VARIANT="" if variant == "plain" else variant)
 
 
 def main() -> int:

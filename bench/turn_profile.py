@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,29 +104,38 @@ SITE = textwrap.dedent('''
 ''')
 
 
-def profile(scheme: str, h: float, seconds: float) -> dict:
+def launch_with_site(site: str, scheme: str, h: float, seconds: float, read: Callable[[Path, dict], dict],
+                     **env: str) -> dict:
+    """One ``cosim launch`` of the paper scenario whose processes load ``site`` as their
+    ``sitecustomize`` (``COSIM_TURN_DIR`` names a directory they may write to); ``read(dir,
+    summary)`` takes what they wrote there before it is removed."""
     with tempfile.TemporaryDirectory() as tmp:
-        site = Path(tmp) / "site"
-        site.mkdir()
-        (site / "sitecustomize.py").write_text(SITE)
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), str(ROOT), os.environ.get("PYTHONPATH", "")]),
-                   COSIM_TURN_DIR=tmp)
+        (Path(tmp) / "site").mkdir()
+        (Path(tmp) / "site" / "sitecustomize.py").write_text(site)
+        full = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(tmp) / "site"), str(ROOT),
+                                                            os.environ.get("PYTHONPATH", "")]),
+                    COSIM_TURN_DIR=tmp, **env)
         out = Path(tmp) / "run"
         subprocess.run([sys.executable, "-m", "cosim.cli", "launch", str(ROOT / "scenarios" / "paper.toml"), "--out",
                         str(out), "--quiet", "--set", f"cosim.scheme={scheme}", "--set", f"cosim.macro_step_s={h}",
-                        "--set", f"scenario.duration_s={seconds}"], env=env, check=True, stdout=subprocess.DEVNULL,
+                        "--set", f"scenario.duration_s={seconds}"], env=full, check=True, stdout=subprocess.DEVNULL,
                        stderr=subprocess.DEVNULL, timeout=900)
-        summary = json.loads((out / "summary.json").read_text())
+        return read(Path(tmp), json.loads((out / "summary.json").read_text()))
+
+
+def profile(scheme: str, h: float, seconds: float) -> dict:
+    def read(tmp: Path, summary: dict) -> dict:
         res: dict = {"scheme": scheme, "h": h, "seconds": seconds, "stepping_s": summary["wall_time_s"],
                      "macro_steps": summary["rows"] - 1,
                      "mean_iterations": summary.get("mean_iterations", 1.0), "participants": {}}
         for name in ("robot_node", "workpiece_node"):
-            acc = json.loads((Path(tmp) / f"{name}.json").read_text())
+            acc = json.loads((tmp / f"{name}.json").read_text())
             turns = acc["own step, send, record"][1]
             res["participants"][name.split("_")[0]] = {
                 "turns": turns, "us_per_turn": {k: 1e6 * t / turns for k, (t, _) in acc.items()},
                 "calls_per_turn": {k: n / turns for k, (_, n) in acc.items()}}
-    return res
+        return res
+    return launch_with_site(SITE, scheme, h, seconds, read)
 
 
 def table(res: dict) -> str:
