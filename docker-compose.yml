@@ -90,7 +90,7 @@ services:
     environment:
       <<: *node-env
       # peer mode: the workpiece also connects to the robot itself (e.g. tcp/router:7447,tcp/robot:7448);
-      # behind the door, peers that meet by Zenoh's gossip alone fail to link now and then (docs/protocol.md)
+      # behind the door, peers that meet by Zenoh's gossip alone fail to link now and then (docs/deployment.md)
       COSIM_CONNECT: ${COSIM_WORKPIECE_CONNECT:-${COSIM_CONNECT:-tcp/router:7447}}
 
   master:

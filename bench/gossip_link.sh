@@ -6,7 +6,7 @@
 #   N=6 bash bench/gossip_link.sh
 #
 # Measured here (2026-12-16, two sets of 6): door on 2 of 12 runs failed ("no data-plane link"),
-# door off 0 of 12.
+# door off 0 of 12. With gossip's greater-zid strategy (2026-12-17): door on 2 of 44, door off 0 of 20.
 set -u
 cd "$(dirname "$0")/.."
 N=${N:-6}

@@ -45,11 +45,15 @@ SEAL_BYTES = _HEADER.size + MAC_BYTES
 # iteration in the payload, checked by cosim.dataplane.Outputs, which refuses any that is not
 # after the last one it took from that sender), so their seal is the MAC alone: version 2, its own
 # MAC domain (a version-1 seal can never pass for one). It saves the header and the sequence
-# bookkeeping on every hop of the critical path (bench/bench_seal.py).
+# bookkeeping on every hop of the critical path (bench/bench_seal.py). The master's grants take it
+# too: a grant only ever raises what a participant may step to (it takes the highest it saw), so
+# a copy of one, in any order, changes nothing; without a sequence a grant sent again after one
+# was lost is taken at once (a version-1 sequence would hold it back until the lost one came).
 _BARE = 2
 BARE_SEAL_BYTES = 1 + MAC_BYTES
 _BARE_PREFIX = bytes([_BARE])
-ORDERED_SUFFIX = "/output"  # the keys whose payloads carry their own origin and order (the data plane's outputs)
+# the keys whose payloads carry their own order: the data plane's outputs, the master's grants
+ORDERED_SUFFIXES = ("/output", "/master/grant")
 
 
 class RunKeyError(ValueError):
@@ -215,8 +219,8 @@ class Opener:
         """(None, the payloads now due, in order) if the message is the run's own, else (why it is refused, [])."""
         if seal is None:
             return "no seal (sent without the run key)", []
-        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # only the outputs' keys take one
-            if not key_expr.endswith(ORDERED_SUFFIX):
+        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # only the outputs' and grants' keys take one
+            if not key_expr.endswith(ORDERED_SUFFIXES):
                 return "an output's seal (version 2) on a key that takes none", []
             if self._verify(key_expr, payload, seal):  # their order is the taker's to check (cosim record)
                 return None, [payload]
@@ -260,7 +264,7 @@ class Opener:
         """Whether a version-2 seal is the run's over (key expression, payload): for the keys whose
         payloads carry their own origin and order, which the taker checks (cosim.dataplane.Outputs).
         Those keys take no other seal on the data plane's receiver (cosim.transport), and no key
-        but theirs (``ORDERED_SUFFIX``) takes this one anywhere (:meth:`open`)."""
+        but theirs (``ORDERED_SUFFIXES``) takes this one anywhere (:meth:`open`)."""
         base, prefix, equal = self._bare.base, _BARE_PREFIX, hmac.compare_digest
 
         def verify(key_expr: str, payload: bytes, seal: bytes) -> bool:

@@ -103,7 +103,7 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
         inbox.put(("master-alive" if alive else "master-lost", b""))
 
     outputs = bus.receiver(bus.key("*", "output"), ordered=True)
-    grants = bus.receiver(bus.key("master", "grant"), capacity=64)
+    grants = bus.receiver(bus.key("master", "grant"), capacity=64, ordered=True)
     bus.subscribe(bus.key(name, "init"), lambda key, payload: inbox.put(("init", payload)))
     bus.subscribe(bus.key(name, "start"), lambda key, payload: inbox.put(("start", payload)))
     bus.subscribe(bus.key("master", "stop"), on_stop)

@@ -193,6 +193,12 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     # wait and with retries from 50 ms (commit 992e398, a launch 0.45 s shorter), the peer-mode
     # namespace test (tests/test_deploy.py) twice found robot and workpiece never announcing
     # through the router within 60 s, a failure not seen before that change.
+    # Two peers that learn of each other by gossip both dial by default; with the door (Zenoh's
+    # user/password) the duplicate is refused on both sides and they stay unlinked (Zenoh issue
+    # 2577, fix not released in 1.10): the peer-mode namespace test lost the master-workpiece
+    # link in 1 of 4-6 runs so. With "greater-zid" only one of the two dials.
+    conf.insert_json5("scouting/gossip/autoconnect_strategy",
+                      '{"peer": {"to_router": "always", "to_peer": "greater-zid"}}')
     # every put carries its publisher's clock: recorders use it as the publish time
     conf.insert_json5("timestamping/enabled", '{"router": true, "peer": true, "client": true}')
     conf.insert_json5("transport/link/tx/lease", str(int(DEFAULT_LEASE_S * 1000)))

@@ -151,6 +151,8 @@ class Granter:
         self.total = total
         self.timeout = step_timeout_s
         self.granted = min(WINDOW, total)
+        self.sent = False  # a grant beyond the start's
+        self._send = bus.sender("master", "grant", ordered=True)  # the highest counts: copies change nothing
         self.cpu_started: float | None = None
 
     def started(self, master: object) -> None:
@@ -164,7 +166,18 @@ class Granter:
     def after_step(self, done: int) -> None:
         if done + WINDOW // 2 > self.granted and self.granted < self.total:
             self.granted = min(done + WINDOW, self.total)
-            self.bus.publish("master", Grant(run=self.bus.run, upto=self.granted))
+            self.grant()
+
+    def grant(self) -> None:
+        self.sent = True
+        self._send(codec.encode(Grant(run=self.bus.run, upto=self.granted)))
+
+    def idle(self) -> None:
+        """After ``RESEND_S`` without a message: the latest grant again. Participants take grants
+        from a bounded ring that a flood on the grant's key can overrun; one that lost the grant
+        it waits for would otherwise wait until the master's step deadline ends the run."""
+        if self.sent:
+            self.grant()
 
 
 def lost_report(bus: Bus, proxies: dict[str, Checked], router: str | None) -> str:
@@ -328,6 +341,7 @@ def _main(argv: list[str] | None) -> int:
         bus.watch_liveliness(bus.key("*", "alive/*"), on_liveliness)
         progress = Progress("master", sc.n_macro, enabled=not args.quiet)
         granter = Granter(bus, proxies, sc.n_macro, step_wall)
+        inbox.idle = granter.idle
         watchdog.start()
         harness.run(sc, out, progress=progress, participants=[proxies[n] for n in roles],
                     started=granter.started, after_step=granter.after_step, tally=tally)

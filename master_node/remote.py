@@ -25,7 +25,7 @@ import numpy as np
 
 from cosim import codec, records
 from cosim.algorithms import CouplingError
-from cosim.dataplane import barrier_timeout
+from cosim.dataplane import RESEND_S, barrier_timeout
 from cosim.participant import Participant, Port
 from cosim.transport import Bus
 from schemas.messages import Announce, Init
@@ -47,6 +47,7 @@ class Inbox:
         self.members: dict[str, Checked] = {}
         self.rejected = 0
         self._logged: set[tuple[str, str]] = set()
+        self.idle: Callable[[], None] | None = None
 
     def add(self, member: Checked) -> None:
         self.members[member.name] = member
@@ -68,14 +69,15 @@ class Inbox:
             self.log.warning("rejected %s from %s: %s", kind, name, reason)
 
     def _next(self, deadline: float) -> tuple[str, str, Any] | None:
-        """The next (sender, kind, payload), or None at ``deadline`` (time.monotonic)."""
-        left = deadline - time.monotonic()
-        if left <= 0:
-            return None
-        try:
-            return self.queue.get(timeout=left)
-        except queue.Empty:
-            return None
+        """The next (sender, kind, payload), or None at ``deadline`` (time.monotonic); ``idle``
+        is called after each ``RESEND_S`` without one."""
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                return self.queue.get(timeout=min(left, RESEND_S))
+            except queue.Empty:
+                if self.idle is not None:
+                    self.idle()
+        return None
 
     def wait(self, member: Checked, kind: str, deadline: float, what: str) -> Any:
         """Dispatch messages until ``member`` has one of ``kind`` (``ready``: returned; ``results``:

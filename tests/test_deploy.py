@@ -374,7 +374,7 @@ def test_compose_topology_in_namespaces_equals_the_local_run(mode: str, hosts: H
     compose_up(hosts, services)
     code = abort_on_exit(hosts, timeout=180)
     wall = time.monotonic() - t0
-    assert code == 0, hosts.log("master")[-2000:]
+    assert code == 0, "\n".join(f"--- {n}:\n{hosts.log(n)[-1500:]}" for n in reversed(ORDER))
     out = tmp_path / "runs" / run
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "ok"

@@ -234,9 +234,12 @@ def test_an_output_seal_opens_only_its_own_key_and_payload_and_no_other_seal_pas
     header, mac = general[:-auth.MAC_BYTES], general[-auth.MAC_BYTES:]
     assert not verify(ke, header + payload, b"\x02" + mac)
     assert not verify(ke, payload, general)  # keys of ordered payloads take no other seal
-    # and no other key takes an output's seal: replayed on a grant's key, it is refused there
-    assert opener.open("cosim/r/master/grant", payload, sealer.bare_sealer("cosim/r/master/grant")(payload))[0] \
+    # and no key but the outputs' and the grants' takes that seal: not a stop's, say
+    assert opener.open("cosim/r/master/stop", payload, sealer.bare_sealer("cosim/r/master/stop")(payload))[0] \
         .startswith("an output's seal")
+    grant = "cosim/r/master/grant"
+    assert opener.open(grant, payload, sealer.bare_sealer(grant)(payload)) == (None, [payload])
+    assert opener.open(grant, payload, bare)[0].startswith("bad MAC")  # an output's seal moved to a grant's key
     assert opener.open(ke, payload, general) == (None, [payload])  # the general seal opens on the general path
     # where observers take outputs (cosim record): the MAC alone, the copies are theirs to refuse
     assert opener.open(ke, payload, bare) == (None, [payload])
@@ -278,18 +281,73 @@ def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
 def test_the_bus_recorder_keeps_each_output_once_whatever_order_the_links_bring_them_in() -> None:
     from cosim import codec
     from cosim.tools.recording import _Copies
-    from schemas.messages import Output
+    from schemas.messages import Grant, Output
 
     def out(step: int, iteration: int = 0, instance: str = "i1") -> bytes:
         return codec.encode(Output(run="r", name="robot", instance=instance, step=step, iteration=iteration,
                                    outputs=[0.0]))
 
+    OUT = "cosim/r/robot/output"
     copies = _Copies("r")
     # a stranger's copy of a later output ahead of the originals of earlier ones, on a lagging link
     arrivals = [out(5), out(1), out(2), out(2, 1), out(5), out(1), out(3), out(-1), out(-1), out(1, instance="i2")]
-    assert [copies.new(p) for p in arrivals] == [True, True, True, True, False, False, True, True, True, True]
+    assert [copies.new(OUT, p) for p in arrivals] == [True, True, True, True, False, False, True, True, True, True]
     small = _Copies("r")
     small.WINDOW = 3  # past the window, what is older than all it remembers counts as taken
-    assert [small.new(out(s)) for s in (10, 11, 12, 13, 1, 10, 14)] == [True, True, True, True, False, False, True]
-    assert copies.new(b"not json") and copies.new(codec.encode(Output(run="other", name="robot", instance="i1", step=1,
-                                                                    iteration=0, outputs=[])))
+    assert [small.new(OUT, out(s)) for s in (10, 11, 12, 13, 1, 10, 14)] == [True, True, True, True, False, False, True]
+    assert copies.new(OUT, b"not json")
+    assert copies.new(OUT, codec.encode(Output(run="other", name="robot", instance="i1", step=1, iteration=0, outputs=[])))
+    # grants by value: the master's re-sends and strangers' copies once, a lagging original still taken
+    grant = "cosim/r/master/grant"
+    assert [copies.new(grant, codec.encode(Grant(run="r", upto=u))) for u in (3072, 4096, 3072, 2048, 4096)] == [
+        True, True, False, True, False]
+
+
+def test_a_grant_a_flood_pushed_out_of_the_ring_comes_again() -> None:
+    """A participant takes grants from a bounded ring (a flood cannot grow its memory): a
+    stranger's flood on the grant's key pushes the genuine grant out. The master sends its latest
+    grant again after each ``RESEND_S`` without a record, and the participant takes the copy at
+    once (the grant's seal is the MAC alone: no sequence to wait on). Real Zenoh sessions: the
+    master's, a participant's, and a stranger's without the key."""
+    import logging
+
+    from cosim import codec
+    from cosim.dataplane import RESEND_S
+    from cosim.transport import Bus, config
+    from master_node.process import WINDOW, Granter
+    from master_node.remote import Inbox
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    key = auth.load()
+    master = Bus("gr", config("peer", [endpoint], []), key)
+    member = Bus("gr", config("peer", [], [endpoint]), key)
+    rogue = Bus("gr", config("peer", [], [endpoint]), None)
+    try:
+        grants = member.receiver(member.key("master", "grant"), capacity=64, ordered=True)
+        granter = Granter(master, {}, 10 * WINDOW, 60.0)
+        inbox = Inbox(master, logging.getLogger("test"))
+        inbox.idle = granter.idle
+        deadline = time.monotonic() + 10
+        while master.connected_peers() < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)  # the subscription known to the master's session
+        granter.after_step(WINDOW)  # the window moves: one grant
+        time.sleep(0.2)
+        for _ in range(500):
+            rogue.put(master.key("master", "grant"), b"x" * 64)
+        time.sleep(0.5)
+
+        def taken() -> list[int]:
+            ups = []
+            while (p := grants.wait(time.monotonic() + 0.05, lambda: False)) is not None:
+                ups.append(codec.decode("grant", p, "gr").upto)
+            return ups
+
+        assert taken() == [], "the flood did not push the grant out: this test proves nothing"
+        assert member.refused_total >= 64
+        assert inbox._next(time.monotonic() + 2.5 * RESEND_S) is None  # no records: the grant again, per RESEND_S
+        again = taken()
+        assert len(again) >= 2 and set(again) == {WINDOW + WINDOW}, again
+    finally:
+        for bus in (rogue, member, master):
+            bus.close()

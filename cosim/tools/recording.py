@@ -188,7 +188,7 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     copies = _Copies(run)
 
     def on_sample(key: str, payload: bytes, publish_ns: int | None) -> None:
-        if bus.sealed and key.endswith(auth.ORDERED_SUFFIX) and not copies.new(payload):
+        if bus.sealed and key.endswith(auth.ORDERED_SUFFIXES) and not copies.new(key, payload):
             bus.refuse(key, "seen before (a replay)")
             return
         log.add(key, payload, publish_ns)
@@ -229,7 +229,7 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
 
 
 class _Copies:
-    """Which outputs a recorder has taken already. Outputs carry the MAC alone (cosim.auth,
+    """Which outputs and grants a recorder has taken already. Outputs carry the MAC alone (cosim.auth,
     version 2): a copy of one passes it, and whoever takes them must refuse copies. The
     participants do it by order (cosim.dataplane.Outputs: at most one output per peer is in
     flight there). A recorder sees them all, on links that may lag: a stranger's copy of a later
@@ -240,6 +240,7 @@ class _Copies:
 
     WINDOW = 16384  # attempts per sender (~1 MB): an original that lags more is lost to its copies
     SENDERS = 16  # they hold the key, so they are few; past this, outputs are kept unchecked
+    GRANTS = 1 << 16  # distinct grants (one per 1024 macro steps); past this, kept unchecked
 
     class _Sender:
         __slots__ = ("seen", "latest", "floor")
@@ -256,8 +257,24 @@ class _Copies:
         self.run = run
         self._decode, self._error, self._hello = codec.decode, codec.DecodeError, HELLO
         self._senders: dict[tuple[str, str], _Copies._Sender] = {}
+        self._grants: set[int] = set()
 
-    def new(self, payload: bytes) -> bool:
+    def _new_grant(self, payload: bytes) -> bool:
+        """The master's grants, once per value: its own re-sends are the same bytes, and a copy of
+        a later grant can come before the original of an earlier one, so by value, not by order."""
+        try:
+            upto = self._decode("grant", payload, self.run).upto
+        except self._error:
+            return True
+        if upto in self._grants:
+            return False
+        if len(self._grants) < self.GRANTS:
+            self._grants.add(upto)
+        return True
+
+    def new(self, topic: str, payload: bytes) -> bool:
+        if topic.endswith("/grant"):
+            return self._new_grant(payload)
         try:
             msg = self._decode("output", payload, self.run)
         except self._error:
