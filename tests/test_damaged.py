@@ -161,11 +161,26 @@ def hit(part: Part, damaged: list[tuple[int, int]], length: int, skip: tuple[int
                for a, b in damaged)
 
 
-def expected(o: Original, damaged: list[tuple[int, int]], length: int) -> tuple[list[tuple[str, int, bytes]], bool]:
+def unchanged(c: Part, data: bytes) -> bool:
+    """Whether the damaged file's bytes of chunk ``c`` still read as its messages, CRC checked:
+    a flipped bit in LZ4's compressed stream can leave the decompressed records as they were
+    (seen once in 10 flips), and then the chunk is intact to any reader."""
+    if c.end > len(data):
+        return False
+    try:
+        chunk = next(iter(StreamReader(BytesIO(data[c.start:c.end]), skip_magic=True, emit_chunks=True).records))
+        inner = breakup_chunk(chunk, validate_crc=True) if isinstance(chunk, Chunk) else []
+    except Exception:  # whatever the damage makes of it: not intact
+        return False
+    return [(m.sequence, m.data) for m in inner if isinstance(m, Message)] == [(m[1], m[2]) for m in c.messages]
+
+
+def expected(o: Original, damaged: list[tuple[int, int]], data: bytes) -> tuple[list[tuple[str, int, bytes]], bool]:
     """The messages recover must keep, in file order, and whether the summary survived."""
+    length = len(data)
     summary_ok = length == len(o.data) and not any(b > o.summary_start for a, b in damaged)
     # a chunk's start and end times are covered by no CRC and say nothing about its messages
-    intact = [not hit(c, damaged, length, (c.start + 9, c.start + 25)) for c in o.chunks]
+    intact = [not hit(c, damaged, length, (c.start + 9, c.start + 25)) or unchanged(c, data) for c in o.chunks]
     named = {cid for c, ok in zip(o.chunks, intact, strict=True) if ok for cid in c.channels}
     known = {o.topics[cid] for cid in (o.topics if summary_ok else named)}
     return [m for c, ok in zip(o.chunks, intact, strict=True) if ok for m in c.messages if m[0] in known], summary_ok
@@ -209,7 +224,7 @@ def test_a_damaged_recording(variant: str, original: Original, tmp_path: Path) -
     damaged = VARIANTS[variant](data, original, rng)
     src = tmp_path / "damaged.mcap"
     src.write_bytes(data)
-    want, summary_ok = expected(original, damaged, len(data))
+    want, summary_ok = expected(original, damaged, bytes(data))
     fixed = tmp_path / "recovered.mcap"
     jobs = {"recover": ("recover", src, "--out", fixed),
             "export": ("export", src, "--csv", tmp_path / "csv", "--quiet"),
