@@ -206,6 +206,11 @@ fi
 
 # --- daemon ----------------------------------------------------------------------------------------
 phase daemon
+# this script's own cgroups, empty, left by a run of it that never reached its teardown (stopped
+# with the session, say): removed first, so that the host check compares this run alone
+for d in /sys/fs/cgroup/*/"$PROJECT" /sys/fs/cgroup/"$PROJECT"; do
+    if [ -d "$d" ] && rmdir "$d" 2>/dev/null; then say "left by an earlier run of this script, removed: cgroup $d"; fi
+done
 BEFORE=$(host_state)
 mkdir -p "$STATE/docker" "$STATE/runs"
 # its own configuration file, not the host's /etc/docker/daemon.json; the key file it writes
