@@ -152,6 +152,7 @@ class Granter:
         self.timeout = step_timeout_s
         self.granted = min(WINDOW, total)
         self.sent = False  # a grant beyond the start's
+        self.done = 0  # macro steps checked
         self._send = bus.sender("master", "grant", ordered=True)  # the highest counts: copies change nothing
         self.cpu_started: float | None = None
 
@@ -164,6 +165,7 @@ class Granter:
                                            grant=self.granted, batch=BATCH, step_timeout_s=self.timeout))
 
     def after_step(self, done: int) -> None:
+        self.done = done
         if done + WINDOW // 2 > self.granted and self.granted < self.total:
             self.granted = min(done + WINDOW, self.total)
             self.grant()
@@ -176,7 +178,7 @@ class Granter:
         """After ``RESEND_S`` without a message: the latest grant again. Participants take grants
         from a bounded ring that a flood on the grant's key can overrun; one that lost the grant
         it waits for would otherwise wait until the master's step deadline ends the run."""
-        if self.sent:
+        if self.sent and self.done < self.total:  # once every step is checked, none waits for one
             self.grant()
 
 

@@ -401,3 +401,59 @@ def test_bad_blocks_and_unredrivable_recordings_give_one_line_and_exit_2(tmp_pat
         assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
         assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr and says in proc.stderr, (args,
                                                                                                         proc.stderr)
+
+
+def test_a_bus_recorder_that_missed_outputs_says_so(tmp_path: Path) -> None:
+    """Two ``cosim record`` beside one run started by hand: the one there from the start has every
+    participant's outputs (as many as each bye says it sent) and exits 0; the one started mid-run
+    says in one line, in its exit status and in the file's metadata which outputs it lacks."""
+    from cosim.transport import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs: list[subprocess.Popen[bytes]] = []
+
+    def start(*args: str, out: int | None = subprocess.DEVNULL) -> subprocess.Popen[bytes]:
+        procs.append(subprocess.Popen([PY, *args], env=env, stdout=out, stderr=subprocess.STDOUT,
+                                      start_new_session=True))
+        return procs[-1]
+
+    def recorder(name: str) -> subprocess.Popen[bytes]:
+        rec = start("-m", "cosim.cli", "record", "--run", "late", "--connect", endpoint, "--out",
+                    str(tmp_path / name), out=subprocess.PIPE)
+        assert rec.stdout is not None and rec.stdout.readline().startswith(b"recording")
+        return rec
+
+    try:
+        start("-m", "master_node", str(SHORT), "--out", str(tmp_path / "out"), "--run", "late", "--listen", endpoint,
+              "--quiet", "--set", "cosim.macro_step_s=1e-5", "--set", "cosim.scheme=jacobi")
+        whole = recorder("whole.mcap")
+        own = f"tcp/127.0.0.1:{free_port()}"
+        for role, wire in (("robot", ["--listen", own]), ("workpiece", ["--connect", own])):
+            start("-m", f"{role}_node", "--run", "late", "--connect", endpoint, *wire)
+        deadline = time.monotonic() + 120
+        while (tmp_path / "whole.mcap").stat().st_size < 1_000_000:  # stepping for a while
+            assert time.monotonic() < deadline, "recording did not grow"
+            time.sleep(0.05)
+        late = recorder("late.mcap")
+        said = {}
+        for name, rec in (("whole", whole), ("late", late)):
+            out, _ = rec.communicate(timeout=180)
+            said[name] = (rec.returncode, out.decode())
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=10)
+            if p.stdout:
+                p.stdout.close()
+    assert said["whole"][0] == 0 and "incomplete" not in said["whole"][1], said["whole"]
+    code, out = said["late"]
+    assert code == 1, out
+    line = next((x for x in out.splitlines() if x.startswith("error: ")), out)
+    assert "late.mcap is incomplete: robot: " in line and "of the 45000 outputs it sent" in line, line
+    with open(tmp_path / "late.mcap", "rb") as fh:
+        meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
+    assert meta["recording"]["complete"] == "false" and "workpiece: " in meta["recording"]["missing"]
+    with open(tmp_path / "whole.mcap", "rb") as fh:
+        assert "recording" not in {m.name for m in make_reader(fh).iter_metadata()}

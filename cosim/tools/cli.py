@@ -514,7 +514,6 @@ def cmd_record(args: argparse.Namespace) -> int:
     scenario_file = Path(args.scenario) if args.scenario else None
     if args.stdin:  # fed by the master that started this process (cosim.observer)
         import json
-        import sys
 
         from cosim.observer import lower_priority
 
@@ -559,6 +558,9 @@ def cmd_record(args: argparse.Namespace) -> int:
     print(f"recorded {log.written} messages on {len(log.counts)} channels -> {args.out}"
           + (f"; refused {refused} (not sealed by the run's key, or copies; in the log once per kind, sender and "
              f"cause)" if refused else ""), flush=True)
+    if log.incomplete:  # started late, or its links lost messages: the file says so too (metadata "recording")
+        print(f"error: record: {args.out} is incomplete: {'; '.join(log.incomplete)}", file=sys.stderr, flush=True)
+        return 1
     return 0
 
 

@@ -79,6 +79,7 @@ class McapLog:
         self.counts: dict[str, int] = {}
         self.written = 0
         self.refused: dict[str, int] = {}  # what the bus refused while recording (cosim.transport.Bus.refuse)
+        self.incomplete: list[str] = []  # a bus recorder's participants whose outputs it did not all get
         self.closed = False
 
     def add(self, key: str, payload: bytes, publish_ns: int | None = None) -> None:
@@ -170,9 +171,10 @@ def _scenario_metadata(init: bytes) -> dict[str, str] | None:
 
 def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, ready: threading.Event | None = None,
            stop: threading.Event | None = None, grace_s: float = 1.0, idle_timeout_s: float = 600.0) -> McapLog:
-    """Record run ``run`` until its master says stop (plus ``grace_s`` for the byes), the master
-    leaves, or ``stop`` is set."""
-    from cosim import auth
+    """Record run ``run`` until its master says stop (at least ``grace_s`` more, and until every
+    participant that announced has said bye or left, at most ``BYES_S`` after the stop), the
+    master leaves, or ``stop`` is set."""
+    from cosim import auth, codec
     from cosim.transport import Bus
 
     key = auth.load()  # before the file exists: no key, no recording
@@ -186,12 +188,32 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     saw_init = threading.Event()
 
     copies = _Copies(run)
+    # What is still on its way after the stop: a participant's last outputs come before its bye on
+    # the same route, and a loaded machine's links lag by seconds (the siege test beside two CPU
+    # hogs, when the stop ended the recording 1 s after it: the robot's last 1229 steps missing).
+    members: set[str] = set()  # participants that announced
+    done: set[str] = set()  # of those, the ones that said bye or left
+
+    sent: dict[str, int] = {}  # participant -> the outputs its bye says it sent
 
     def on_sample(key: str, payload: bytes, publish_ns: int | None) -> None:
-        if bus.sealed and key.endswith(auth.ORDERED_SUFFIXES) and not copies.new(key, payload):
-            bus.refuse(key, "seen before (a replay)")
-            return
+        if key.endswith(auth.ORDERED_SUFFIXES):
+            if bus.sealed and not copies.new(key, payload):
+                bus.refuse(key, "seen before (a replay)")
+                return
+            if not bus.sealed:
+                copies.tally(key, payload)
         log.add(key, payload, publish_ns)
+        parts = key.split("/")
+        if len(parts) == 4 and parts[2] != "master":
+            if parts[3] == "announce" and len(members) < MAX_MEMBERS:
+                members.add(parts[2])
+            elif parts[3] == "bye":
+                done.add(parts[2])
+                with contextlib.suppress(Exception):  # what does not decode says nothing of the count
+                    bye = codec.decode("bye", payload, run)
+                    if len(sent) < MAX_MEMBERS:
+                        sent[bye.name] = bye.stats.commands
         if key.endswith("/master/stop"):
             end_at.append(time.monotonic() + grace_s)
         elif key.endswith("/init") and not saw_init.is_set():
@@ -202,8 +224,16 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
 
     log_meta: list[dict[str, str]] = []
     bus.subscribe_raw(f"cosim/{run}/**", on_sample)
-    bus.watch_liveliness(f"cosim/{run}/master/alive/*",
-                         lambda key, alive: None if alive else end_at.append(time.monotonic() + grace_s))
+    def on_liveliness(key: str, alive: bool) -> None:
+        name = key.split("/")[2]  # cosim/<run>/<name>/alive/<instance>
+        if alive:
+            return
+        if name == "master":
+            end_at.append(time.monotonic() + grace_s)
+        else:
+            done.add(name)
+
+    bus.watch_liveliness(f"cosim/{run}/*/alive/*", on_liveliness)
     deadline = time.monotonic() + 30.0
     while bus.connected_peers() == 0 and time.monotonic() < deadline and not finished.is_set():
         time.sleep(0.02)
@@ -218,14 +248,30 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
             if log_meta:
                 log.metadata("scenario", log_meta.pop())
             now = time.monotonic()
-            if (end_at and now > min(end_at)) or now - last > idle_timeout_s:
+            # a recorder started late knows the participants by their outputs, not their announcements
+            if end_at and now > min(end_at) and ((members | copies.taken.keys()) <= done
+                                                 or now > min(end_at) - grace_s + BYES_S):
+                break
+            if now - last > idle_timeout_s:
                 break
             finished.wait(0.05)
     finally:
         log.refused = dict(bus.refused)
         bus.close()
+        for name in sorted(members | copies.taken.keys() | sent.keys()):
+            got = copies.taken.get(name, 0)
+            if name not in sent:
+                log.incomplete.append(f"{name}: {got} outputs, and no bye to say how many it sent")
+            elif got < sent[name]:
+                log.incomplete.append(f"{name}: {got} of the {sent[name]} outputs it sent")
+        if log.incomplete:
+            log.metadata("recording", {"complete": "false", "missing": "; ".join(log.incomplete)})
         log.close()
     return log
+
+
+BYES_S = 30.0  # after the stop, how long a recorder waits for the byes of participants still on their way
+MAX_MEMBERS = 64  # participants whose bye a recorder waits for (names from announcements: an open run's strangers)
 
 
 class _Copies:
@@ -258,6 +304,18 @@ class _Copies:
         self._decode, self._error, self._hello = codec.decode, codec.DecodeError, HELLO
         self._senders: dict[tuple[str, str], _Copies._Sender] = {}
         self._grants: set[int] = set()
+        self.taken: Counter[str] = Counter()  # participant -> its outputs taken (the start barrier's hellos aside)
+
+    def tally(self, topic: str, payload: bytes) -> None:
+        """Count an output taken unchecked (a run without a key: nothing to refuse copies by)."""
+        if not topic.endswith("/output"):
+            return
+        try:
+            msg = self._decode("output", payload, self.run)
+        except self._error:
+            return
+        if msg.step != self._hello and len(self.taken) < self.SENDERS:
+            self.taken[msg.name] += 1
 
     def _new_grant(self, payload: bytes) -> bool:
         """The master's grants, once per value: its own re-sends are the same bytes, and a copy of
@@ -289,6 +347,7 @@ class _Copies:
             sender = self._senders[key] = self._Sender()
         if attempt <= sender.floor or attempt in sender.seen:
             return False
+        self.taken[msg.name] += 1
         sender.seen.add(attempt)
         heapq.heappush(sender.latest, attempt)
         if len(sender.latest) > self.WINDOW:
