@@ -96,8 +96,10 @@ class Local(Participant):
     """This process's model inside its copy of the algorithm."""
 
     def __init__(self, model: Participant, y0: np.ndarray, send: Callable[[bytes], None], run: str, instance: str,
-                 buffer: RecordBuffer, stats: dict[str, Any]) -> None:
+                 buffer: RecordBuffer, stats: dict[str, Any], flush: Callable[[], None] = lambda: None) -> None:
+        """``flush``: the buffer's block sent now (it holds as many records as a block may)."""
         self.model = model
+        self.flush = flush
         self.name, self.inputs, self.outputs = model.name, model.inputs, model.outputs
         self.columns, self.micro_step = model.columns, model.micro_step
         self.y0 = y0
@@ -140,6 +142,8 @@ class Local(Participant):
                         step, n_micro, (step + n_micro) * self.micro_step, model.interface_work(), dt, coeffs, y,
                         self._obs)
         at.save = at.restore = False
+        if self.buffer.over():
+            self.flush()
         self.stats["commands"] += 1
         self.stats["compute_s"] += dt
         if at.iteration == 0:
@@ -324,7 +328,7 @@ class Stepper:
             y0 = np.asarray(info.y0, dtype=np.float64)
             if info.name == model.name:
                 members.append(Local(model, y0, send_kept, bus.run, instance, self.buffer,
-                                     stats))  # the same publisher as the hellos (one order)
+                                     stats, self.flush))  # the same publisher as the hellos (one order)
             else:
                 ports = codec.participant_ports(info.inputs), codec.participant_ports(info.outputs)
                 members.append(Peer(info.name, info.instance, *ports, y0, model.micro_step, arrivals,

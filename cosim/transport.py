@@ -208,9 +208,10 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
         # through the batching pipeline: a loopback round trip 50-93 us instead of 78-124 and a
         # third to a half of the CPU per message (two processes, measured here). It has no QoS
         # priorities (we use none) and no fragmentation (our messages stay under 64 KiB; a block
-        # of 64 records is ~30 kB). But peers that meet by gossip while it is on fail to connect
-        # to each other in about a third of the starts (measured: 3 of 11, 0 of 10 without), so
-        # it is for processes wired explicitly, as `cosim launch` does: off by default.
+        # of records at most ~43 kB: cosim.records.MAX_BLOCK_BYTES). But peers that meet by
+        # gossip while it is on fail to connect to each other in about a third of the starts
+        # (measured: 3 of 11, 0 of 10 without), so it is for processes wired explicitly, as
+        # `cosim launch` does: off by default.
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
     for key, value in (extra or {}).items():

@@ -4,6 +4,7 @@ codec puts on the wire (checked with an independent JSON Schema validator)."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import jsonschema
@@ -138,3 +139,43 @@ def test_a_block_whose_bytes_do_not_match_its_declared_layout_is_refused(change:
     bad = codec.decode("results", codec.encode(msgspec.structs.replace(good, **change)), "r")
     with pytest.raises(records.RecordError, match=reason):
         records.unpack(bad)
+
+
+def test_a_block_of_records_crosses_a_low_latency_link_whatever_the_participant(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Zenoh's low-latency transport (`cosim launch`'s) does not fragment: a message over its 64 KiB
+    batch closes the link. A block holds at most ``MAX_BLOCK_BYTES`` of records, so a full one of a
+    wide participant (3 x 20 inputs, 30 outputs, 40 observed columns; 64 of its records would be
+    94 kB encoded) and of the paper's robot both arrive, through real sessions on loopback."""
+    from cosim import auth
+    from cosim.transport import Bus, config, free_port
+
+    monkeypatch.setenv("COSIM_LOWLATENCY", "1")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    key = auth.load()
+    a = Bus("blk", config("peer", [endpoint], []), key)
+    b = Bus("blk", config("peer", [], [endpoint]), key)
+    try:
+        got = b.receiver(b.key("wide", "results"), capacity=8)
+        send = a.sender("wide", "results")
+        deadline = time.monotonic() + 10
+        while a.connected_peers() == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)
+        for sizes in ((20, 30, 40), (3, 6, 9)):
+            buf = records.RecordBuffer("blk", "wide", "i", *sizes, 64)
+            coeffs, out, obs = np.ones((3, sizes[0])), np.ones(sizes[1]), np.ones(sizes[2])
+            blocks = []
+            for n in range(64 + 100):  # a batch, then a macro step's 100 iterations (as Local.begin_step adds them)
+                buf.add(n, n, 0, 0, n, 1, 0.0, 0.0, 0.0, coeffs, out, obs)
+                if buf.over():
+                    blocks.append(codec.encode(buf.take()))
+            blocks.append(codec.encode(buf.take()))
+            assert sum(len(records.unpack(codec.decode("results", b, "blk"))) for b in blocks) == 164
+            for block in blocks:
+                send(block)
+                payload = got.wait(time.monotonic() + 5)
+                assert payload == block, f"a block of {len(block)} bytes ({sizes}) did not arrive"
+        assert a.connected_peers() == 1  # the link still up
+    finally:
+        b.close()
+        a.close()
