@@ -96,7 +96,7 @@ class Local(Participant):
     """This process's model inside its copy of the algorithm."""
 
     def __init__(self, model: Participant, y0: np.ndarray, send: Callable[[bytes], None], run: str, instance: str,
-                 buffer: RecordBuffer, stats: dict[str, Any], flush: Callable[[], None] = lambda: None) -> None:
+                 buffer: RecordBuffer, stats: dict[str, Any], flush: Callable[[], None]) -> None:
         """``flush``: the buffer's block sent now (it holds as many records as a block may)."""
         self.model = model
         self.flush = flush

@@ -66,6 +66,11 @@ end_phase() {
 }
 
 # --- what may be left behind: compared before and after ---------------------------------------------
+# the cgroups of this script's daemon (its --cgroup-parent), those that exist
+own_cgroups() {
+    ls -d /sys/fs/cgroup/*/"$PROJECT" /sys/fs/cgroup/"$PROJECT" 2>/dev/null || true
+}
+
 host_state() {
     echo "# processes"
     for p in dockerd containerd containerd-shim docker-proxy; do echo "$p $(pgrep -c -x "$p" || true)"; done
@@ -85,7 +90,8 @@ host_state() {
     echo "# modules"
     if [ -r /proc/modules ]; then cut -d' ' -f1 /proc/modules | sort; fi
     echo "# cgroups"
-    ls -d /sys/fs/cgroup/*/docker /sys/fs/cgroup/*/"$PROJECT" /sys/fs/cgroup/"$PROJECT" 2>/dev/null || true
+    ls -d /sys/fs/cgroup/*/docker 2>/dev/null || true
+    own_cgroups
     echo "# files"
     ls -A /etc/docker 2>/dev/null | sed 's|^|/etc/docker/|' || true
     ls -d /run/docker /run/docker.sock /var/lib/docker /var/lib/containerd /run/containerd 2>/dev/null || true
@@ -127,8 +133,8 @@ teardown() {
             say "left mounted by the daemon, unmounted: $m"
             umount -l "$m" || true
         done
-        for d in /sys/fs/cgroup/*/"$PROJECT" /sys/fs/cgroup/"$PROJECT"; do
-            if [ -d "$d" ]; then rmdir "$d" 2>/dev/null || say "cgroup $d: not empty"; fi
+        for d in $(own_cgroups); do
+            rmdir "$d" 2>/dev/null || say "cgroup $d: not empty"
         done
         if [ "${COSIM_E2E_KEEP:-0}" = 1 ]; then
             rm -rf --one-file-system "$STATE/docker"
@@ -208,8 +214,8 @@ fi
 phase daemon
 # this script's own cgroups, empty, left by a run of it that never reached its teardown (stopped
 # with the session, say): removed first, so that the host check compares this run alone
-for d in /sys/fs/cgroup/*/"$PROJECT" /sys/fs/cgroup/"$PROJECT"; do
-    if [ -d "$d" ] && rmdir "$d" 2>/dev/null; then say "left by an earlier run of this script, removed: cgroup $d"; fi
+for d in $(own_cgroups); do
+    if rmdir "$d" 2>/dev/null; then say "left by an earlier run of this script, removed: cgroup $d"; fi
 done
 BEFORE=$(host_state)
 mkdir -p "$STATE/docker" "$STATE/runs"

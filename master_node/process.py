@@ -150,8 +150,7 @@ class Granter:
         self.members = members
         self.total = total
         self.timeout = step_timeout_s
-        self.granted = min(WINDOW, total)
-        self.sent = False  # a grant beyond the start's
+        self.granted = self.first = min(WINDOW, total)  # the start's grant
         self.done = 0  # macro steps checked
         self._send = bus.sender("master", "grant", ordered=True)  # the highest counts: copies change nothing
         self.cpu_started: float | None = None
@@ -171,14 +170,13 @@ class Granter:
             self.grant()
 
     def grant(self) -> None:
-        self.sent = True
         self._send(codec.encode(Grant(run=self.bus.run, upto=self.granted)))
 
     def idle(self) -> None:
         """After ``RESEND_S`` without a message: the latest grant again. Participants take grants
         from a bounded ring that a flood on the grant's key can overrun; one that lost the grant
         it waits for would otherwise wait until the master's step deadline ends the run."""
-        if self.sent and self.done < self.total:  # once every step is checked, none waits for one
+        if self.first < self.granted and self.done < self.total:  # once every step is checked, none waits for one
             self.grant()
 
 

@@ -151,6 +151,16 @@ def test_the_mcap_holds_exactly_the_messages_exchanged(tmp_path: Path) -> None:
     assert seen == counts
 
 
+def _reap(procs: list[subprocess.Popen[bytes]]) -> None:
+    """Kill what is still running of ``procs`` (each its own process group) and close their pipes."""
+    for p in procs:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=10)
+        if p.stdout:
+            p.stdout.close()
+
+
 def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -> None:
     from cosim.transport import free_port
 
@@ -181,12 +191,7 @@ def test_a_killed_recorder_leaves_a_file_that_recover_rewrites(tmp_path: Path) -
         os.kill(rec.pid, signal.SIGKILL)
         rec.wait(timeout=10)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout=10)
-            if p.stdout:
-                p.stdout.close()
+        _reap(procs)
     with open(mcap, "rb") as fh:
         try:
             unfinished = make_reader(fh).get_summary()
@@ -441,12 +446,7 @@ def test_a_bus_recorder_that_missed_outputs_says_so(tmp_path: Path) -> None:
             out, _ = rec.communicate(timeout=180)
             said[name] = (rec.returncode, out.decode())
     finally:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout=10)
-            if p.stdout:
-                p.stdout.close()
+        _reap(procs)
     assert said["whole"][0] == 0 and "incomplete" not in said["whole"][1], said["whole"]
     code, out = said["late"]
     assert code == 1, out
