@@ -40,7 +40,7 @@ from cosim.dataplane import Control, Ended, PeerLostError, Stepper
 from cosim.participant import Participant
 from cosim.progress import Reminder
 from cosim.scenario import Scenario, ScenarioError, validate
-from cosim.transport import Bus
+from cosim.transport import Bus, MessageTooLargeError
 from cosim.usage import INIT_TIMEOUT_RANGE, OneLineParser, UserError, add_bus_flags, check_environment, seconds
 from schemas.messages import Announce, Bye, Error, Ready, Start, Stats
 
@@ -218,6 +218,11 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
         # the master's own copy meets the same condition in the records; say it anyway
         log.error("%s", exc)
         error(str(exc))
+    except MessageTooLargeError as exc:  # a participant's outputs too many for the transport: a setup matter
+        log.error("%s", exc)
+        error(str(exc))
+        time.sleep(0.1)
+        return EXIT_USAGE
     except Exception as exc:  # a broken model: report and leave (failure contract)
         log.exception("step failed")
         error(str(exc))
@@ -283,6 +288,9 @@ def main(argv: list[str] | None, role: str, template: type[Participant],
     endpoint = (endpoints(args.connect, "COSIM_CONNECT") or [DEFAULT_ENDPOINT])[0]
     try:
         return serve(factory, args.name, role, bus, template, init_timeout_s=args.init_timeout, endpoint=endpoint)
+    except MessageTooLargeError as exc:  # its announcement or readiness, too large for the transport
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     except KeyboardInterrupt:
         return EXIT_FAILED
     finally:

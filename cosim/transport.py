@@ -46,6 +46,11 @@ DEFAULT_LEASE_S = 3.0  # zenoh's own default is 10 s; a link silent this long is
 # Our largest message is a block of records (a mono recording's results: ~0.6 MB); Zenoh's own
 # limit is 1 GiB, which lets one stranger's message take a gigabyte of a process's memory.
 MAX_MESSAGE_BYTES = 4 << 20
+# Zenoh's low-latency transport does not fragment (Zenoh issue 1087): a message whose frame passes
+# 48 KiB is lost, and every later one on that link with it, the link still "up" (measured here:
+# 49,100 bytes of payload arrive, 49,150 do not). A session on it refuses, in one line, any put
+# over this (payload and seal; the key expression and Zenoh's headers take the rest).
+LOWLATENCY_MAX_BYTES = 48_000
 MODES = ("peer", "client", "router")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/(.+)$")
@@ -54,6 +59,10 @@ _HOST_PORT = re.compile(r"^(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):([0-9]{1,5})$")
 
 class TransportError(RuntimeError):
     pass
+
+
+class MessageTooLargeError(TransportError):
+    """A message the session's transport cannot carry: one line, exit code 2."""
 
 
 class ConfigError(ValueError):
@@ -207,9 +216,9 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
         # Zenoh's low-latency transport writes each message straight to the link instead of
         # through the batching pipeline: a loopback round trip 50-93 us instead of 78-124 and a
         # third to a half of the CPU per message (two processes, measured here). It has no QoS
-        # priorities (we use none) and no fragmentation (our messages stay under 64 KiB; a block
-        # of records at most ~43 kB: cosim.records.MAX_BLOCK_BYTES). But peers that meet by
-        # gossip while it is on fail to connect to each other in about a third of the starts
+        # priorities (we use none) and no fragmentation: a session on it takes no message over
+        # LOWLATENCY_MAX_BYTES (a block of records holds at most cosim.records.MAX_BLOCK_BYTES).
+        # But peers that meet by gossip while it is on fail to connect in about a third of the starts
         # (measured: 3 of 11, 0 of 10 without), so it is for processes wired explicitly, as
         # `cosim launch` does: off by default.
         conf.insert_json5("transport/unicast/lowlatency", "true")
@@ -297,6 +306,13 @@ def _integral(endpoint: str) -> bool:
     return proto == "tcp" and (host.startswith("127.") or host in ("localhost", "::1"))
 
 
+def _lowlatency(conf: zenoh.Config) -> bool:
+    try:
+        return json.loads(conf.get_json("transport/unicast/lowlatency")) is True
+    except (zenoh.ZError, ValueError):
+        return False
+
+
 def _endpoints(conf: zenoh.Config) -> list[str]:
     """This session's own listen and connect endpoints (a list, or lists per mode)."""
     data = json.loads(str(conf))
@@ -365,6 +381,8 @@ class Bus:
         self.sealed = sealing(key, _endpoints(conf))
         self._sealer = auth.Sealer(key) if key is not None and self.sealed else None
         self._opener = auth.Opener(key, self._sealer) if key is not None and self._sealer is not None else None
+        self.lowlatency = _lowlatency(conf)
+        self.max_put = LOWLATENCY_MAX_BYTES if self.lowlatency else MAX_MESSAGE_BYTES
         self.refused: dict[str, int] = {}  # "<kind> from <name>: <why>" -> count
         self._refused_lock = threading.Lock()
         self._deliver = threading.RLock()
@@ -430,7 +448,17 @@ class Bus:
                     key, express=express, congestion_control=zenoh.CongestionControl.BLOCK)
         return pub
 
+    def too_large(self, key: str, size: int) -> MessageTooLargeError:
+        if self.lowlatency:
+            return MessageTooLargeError(
+                f"{key}: a message of {size} bytes, more than the {self.max_put} Zenoh's low-latency transport "
+                f"carries (COSIM_LOWLATENCY=1, which `cosim launch` sets): run with COSIM_LOWLATENCY=0")
+        return MessageTooLargeError(f"{key}: a message of {size} bytes, more than the {self.max_put} the processes "
+                                    f"of a run take")
+
     def put(self, key: str, payload: bytes) -> None:
+        if len(payload) > self.max_put:
+            raise self.too_large(key, len(payload))
         pub = self._publisher(key, True)
         if self._sealer is not None:
             pub.put(payload, attachment=self._sealer.seal(key, payload))
@@ -446,18 +474,26 @@ class Bus:
         (cosim.dataplane.Outputs), so the seal is the MAC alone (cosim.auth, version 2)."""
         key = self.key(participant, kind)
         pub = self._publisher(key, EXPRESS)
-        put = pub.put
+        put, limit, too_large = pub.put, self.max_put, self.too_large
+        # the size checked here, in the one frame each put takes (it runs on every hop)
         if self._sealer is None:
-            send: Callable[[bytes], None] = put
+            def send(payload: bytes) -> None:
+                if len(payload) > limit:
+                    raise too_large(key, len(payload))
+                put(payload)
         elif ordered:
             seal = self._sealer.bare_sealer(key)
 
             def send(payload: bytes) -> None:
+                if len(payload) > limit:
+                    raise too_large(key, len(payload))
                 put(payload, attachment=seal(payload))
         else:
             general = self._sealer.seal
 
             def send(payload: bytes) -> None:
+                if len(payload) > limit:
+                    raise too_large(key, len(payload))
                 put(payload, attachment=general(key, payload))
         if not self.taps:
             return send

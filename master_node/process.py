@@ -41,7 +41,7 @@ from cosim.participant import Port
 from cosim.progress import Progress, Reminder
 from cosim.rundir import OutputError, begin, check_writable, check_writable_file, finish, prepare_out, storage_reason
 from cosim.scenario import Scenario, ScenarioError, load
-from cosim.transport import DEFAULT_ENDPOINT, Bus, TransportError, endpoints, process_config
+from cosim.transport import DEFAULT_ENDPOINT, Bus, MessageTooLargeError, TransportError, endpoints, process_config
 from cosim.usage import (
     INIT_TIMEOUT_RANGE,
     STEP_TIMEOUT_RANGE,
@@ -350,6 +350,10 @@ def _main(argv: list[str] | None) -> int:
     except HandshakeError as exc:
         interrupts.finishing()
         reason, code = str(exc), 2
+    except MessageTooLargeError as exc:  # an init or start the transport cannot carry: a setup matter
+        interrupts.finishing()
+        reason, code = str(exc), 2
+        log.error("aborting run %s: %s", args.run, reason)
     except (ParticipantLostError, CouplingError) as exc:
         interrupts.finishing()
         report = lost_report(bus, proxies, router) if isinstance(exc, ParticipantLostError) else ""

@@ -179,3 +179,57 @@ def test_a_block_of_records_crosses_a_low_latency_link_whatever_the_participant(
     finally:
         b.close()
         a.close()
+
+
+def test_a_low_latency_session_refuses_in_one_line_what_its_transport_would_lose(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Zenoh's low-latency transport loses a message over its 48 KiB frame, and every later one on
+    the link (the first pair of sessions below shows it, so that the bound is known to matter). A
+    bus on it sends a message of ``LOWLATENCY_MAX_BYTES`` sealed, and refuses one byte more with an
+    error naming the key, the size and the way out, before anything leaves: the link carries on."""
+    import zenoh
+
+    from cosim import auth
+    from cosim.transport import LOWLATENCY_MAX_BYTES, Bus, MessageTooLargeError, config, free_port
+
+    monkeypatch.setenv("COSIM_LOWLATENCY", "1")
+    key = auth.load()
+
+    def pair() -> tuple[Bus, Bus]:
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        a, b = Bus("big", config("peer", [endpoint], []), key), Bus("big", config("peer", [], [endpoint]), key)
+        deadline = time.monotonic() + 10
+        while a.connected_peers() == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return a, b
+
+    a, b = pair()
+    try:  # the transport's own limit, without our bound: 49,200 bytes (unsealed, raw) and all after are lost
+        got = b.receiver(b.key("w", "results"), capacity=8)
+        time.sleep(0.3)
+        raw = a.session.declare_publisher(a.key("w", "results"), congestion_control=zenoh.CongestionControl.BLOCK)
+        raw.put(bytes(49_200))
+        raw.put(bytes(100))
+        assert got.wait(time.monotonic() + 1.5) is None
+        raw.undeclare()
+    finally:
+        b.close()
+        a.close()
+    a, b = pair()
+    try:
+        assert a.lowlatency and a.max_put == LOWLATENCY_MAX_BYTES
+        got = b.receiver(b.key("w", "results"), capacity=8)
+        outputs = b.receiver(b.key("w", "output"), capacity=8, ordered=True)
+        time.sleep(0.3)
+        send = a.sender("w", "output", ordered=True)
+        for what, put in (("put", lambda p: a.put(a.key("w", "results"), p)), ("sender", send)):
+            with pytest.raises(MessageTooLargeError) as exc:
+                put(bytes(LOWLATENCY_MAX_BYTES + 1))
+            line = str(exc.value)
+            assert "\n" not in line and f"{LOWLATENCY_MAX_BYTES + 1} bytes" in line and "COSIM_LOWLATENCY=0" in line
+            assert line.startswith("cosim/big/w/"), line
+            put(bytes(LOWLATENCY_MAX_BYTES))
+            receiver = got if what == "put" else outputs
+            assert receiver.wait(time.monotonic() + 5) == bytes(LOWLATENCY_MAX_BYTES), what
+    finally:
+        b.close()
+        a.close()

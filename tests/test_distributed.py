@@ -184,7 +184,7 @@ def test_a_second_participant_with_the_same_name_is_refused(procs: Procs, tmp_pa
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out"
     # long enough for a twin to start mid-run
-    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.45")
+    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.3")
     ps = start_run(procs, "dup", out, *sets, endpoint=endpoint)
     wait_for(lambda: _stepping(out), 120, "the run to step")
     twin = procs.start("twin", "-m", "robot_node", "--run", "dup", "--connect", endpoint)

@@ -7,6 +7,7 @@ a few at a time (each is mostly Python's start-up) and are checked one by one.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -88,6 +89,9 @@ CASES: dict[str, Case] = {
     "launch-lease-soon": Case(launch(), ("COSIM_LEASE_S = 'soon'",), {"COSIM_LEASE_S": "soon"}),
     "launch-connect-garbage": Case(launch(), ("COSIM_CONNECT = 'nowhere'",), {"COSIM_CONNECT": "nowhere"}),
     "launch-lowlatency-maybe": Case(launch(), ("COSIM_LOWLATENCY = 'maybe'",), {"COSIM_LOWLATENCY": "maybe"}),
+    "launch-lowlatency-init-too-large": Case(launch("--set", "scenario.description=" + "x" * 50_000),
+                                             ("COSIM_LOWLATENCY = '1'", "more than the 48000", "set 0"),
+                                             {"COSIM_LOWLATENCY": "1"}),
     "seal-off-without-door": Case(["robot", "--run", "r"], ("COSIM_SEAL = 0 without COSIM_ZENOH_AUTH = 1",),
                                   {"COSIM_SEAL": "0", "COSIM_ZENOH_AUTH": "0"}),
     "seal-off-across-a-network": Case(["robot", "--run", "r", "--connect", "tcp/10.9.8.7:7447"],
@@ -235,3 +239,16 @@ def test_a_process_started_alone_says_what_it_waits_for_then_exits_2(tmp_path: P
     assert said and f"cosim robot --run alone2 --connect {listen}" in said[0], lines
     assert "Traceback" not in "\n".join(lines)
     assert lines[-1].startswith("error: no announcement from robot, workpiece")
+
+
+def test_launch_takes_the_batching_transport_for_an_init_the_low_latency_one_cannot_carry(tmp_path: Path) -> None:
+    """A scenario of 50 kB (its description) makes an init over the 48 KiB frame of Zenoh's
+    low-latency transport, which would lose it and every later message on the link: launch says
+    so and runs on the batching transport, to the end."""
+    env = {k: v for k, v in os.environ.items() if k != "COSIM_LOWLATENCY"}
+    proc = subprocess.run([sys.executable, "-m", "cosim.cli", *launch("--set", "scenario.description=" + "x" * 50_000)
+                           ], capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
+    out = tmp_path / "OUT"
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "the run uses its batching transport (COSIM_LOWLATENCY=0)" in proc.stdout
+    assert json.loads((out / "summary.json").read_text())["status"] == "ok"

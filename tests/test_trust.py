@@ -30,7 +30,7 @@ from cosim.transport import ConfigError, free_port, process_config
 
 ROGUE = Path(__file__).with_name("rogue.py")
 # iterative: replays of earlier iterations meet the outputs' (step, iteration) order
-SETS = ("cosim.scheme=iterative", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.2")
+SETS = ("cosim.scheme=iterative", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.15")  # into the cut
 
 
 @pytest.fixture
@@ -191,8 +191,9 @@ def test_launch_hands_its_children_a_fresh_key_through_a_pipe(tmp_path: Path) ->
     psutil = pytest.importorskip("psutil")
     env = {k: v for k, v in os.environ.items() if k != "COSIM_KEY_FILE"}
     out = tmp_path / "out"
+    # children live for their start-up (2-3 s of imports and handshake) and 10,000 steps: time to look
     cmd = [sys.executable, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet", "--no-record",
-           "--set", "scenario.duration_s=0.45", "--set", "cosim.macro_step_s=1e-5"]
+           "--set", "scenario.duration_s=0.1", "--set", "cosim.macro_step_s=1e-5"]
     launch = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     try:
         wait_for(lambda: len(psutil.Process(launch.pid).children()) == 3, 60, "three children")

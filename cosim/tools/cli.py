@@ -406,6 +406,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     user_key = bool(os.environ.get("COSIM_KEY_FILE", "").strip())
     key = auth.load() if user_key else None if insecure else auth.new_key()
     run = check_run_id(args.run) if args.run else f"run-{uuid.uuid4().hex[:8]}"
+    transport = _launch_transport(sc, run)
     # with a certificate (COSIM_TLS_CERT/KEY, COSIM_TLS_CA) every link is TLS, as across hosts
     proto = "tls" if os.environ.get("COSIM_TLS_CERT", "").strip() else "tcp"
     endpoint = f"{proto}/127.0.0.1:{free_port()}"
@@ -426,7 +427,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     # the three use the low-latency transport (cosim.transport.config)
     env = {k: v for k, v in os.environ.items() if k not in ("COSIM_KEY_FILE", "COSIM_KEY_FD")}
     env.update(PYTHONUNBUFFERED="1")
-    env.setdefault("COSIM_LOWLATENCY", "1")
+    env["COSIM_LOWLATENCY"] = transport
     env.setdefault("COSIM_ZENOH_AUTH", "1")  # the door too: launch wires its processes explicitly
     if key is not None and not user_key and env["COSIM_ZENOH_AUTH"].strip().lower() in ("1", "true", "yes"):
         # a key only these children hold, a door that admits no one else, loopback links: a seal on
@@ -491,6 +492,30 @@ def cmd_launch(args: argparse.Namespace) -> int:
         if rc not in (0, None) and code == 0:
             code = 1
     return code if code is not None else 1
+
+
+def _launch_transport(sc: Scenario, run: str) -> str:
+    """COSIM_LOWLATENCY for launch's children: Zenoh's low-latency transport, unless the master's
+    init (the scenario) would be more than it carries (cosim.transport.LOWLATENCY_MAX_BYTES); the
+    user's own setting is kept, or refused in one line when it cannot carry the init."""
+    import os
+
+    from cosim import codec
+    from cosim.transport import LOWLATENCY_MAX_BYTES, lowlatency
+    from schemas.messages import Init
+
+    chosen = os.environ.get("COSIM_LOWLATENCY", "").strip()
+    # the init as the master sends it, with room for the longest name and inputs at t = 0 beside it
+    size = len(codec.encode(Init(run=run, name="x" * 64, instance="x" * 32, scenario=sc.data, u0=None))) + 4096
+    if size <= LOWLATENCY_MAX_BYTES:
+        return chosen or "1"
+    if chosen and lowlatency():
+        raise UserError(f"COSIM_LOWLATENCY = {chosen!r}: the scenario makes an init of about {size} bytes, more than "
+                        f"the {LOWLATENCY_MAX_BYTES} Zenoh's low-latency transport carries: unset it, or set 0")
+    if not chosen:
+        print(f"launch: the scenario makes an init of about {size} bytes, more than the {LOWLATENCY_MAX_BYTES} Zenoh's "
+              f"low-latency transport carries: the run uses its batching transport (COSIM_LOWLATENCY=0)", flush=True)
+    return chosen or "0"
 
 
 def _writable(out: Path) -> None:
