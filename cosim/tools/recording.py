@@ -28,6 +28,7 @@ import contextlib
 import heapq
 import json
 import os
+import sys
 import threading
 import time
 import warnings
@@ -224,13 +225,21 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
 
     log_meta: list[dict[str, str]] = []
     bus.subscribe_raw(f"cosim/{run}/**", on_sample)
+    started = time.monotonic()
+    left_early: dict[str, float] = {}  # participant -> seconds into the recording its token left, before its bye
+
     def on_liveliness(key: str, alive: bool) -> None:
         name = key.split("/")[2]  # cosim/<run>/<name>/alive/<instance>
         if alive:
             return
         if name == "master":
+            if not end_at:  # no stop before it: the master died, or this recorder's link to it was lost
+                print(f"warning: record: the master's liveliness token left {time.monotonic() - started:.1f} s into "
+                      f"the recording, before its stop", file=sys.stderr, flush=True)
             end_at.append(time.monotonic() + grace_s)
         else:
+            if name not in sent and len(left_early) < MAX_MEMBERS:
+                left_early.setdefault(name, time.monotonic() - started)
             done.add(name)
 
     bus.watch_liveliness(f"cosim/{run}/*/alive/*", on_liveliness)
@@ -261,7 +270,10 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
         for name in sorted(members | copies.taken.keys() | sent.keys()):
             got = copies.taken.get(name, 0)
             if name not in sent:
-                log.incomplete.append(f"{name}: {got} outputs, and no bye to say how many it sent")
+                # a token that left with no bye before it: the process died, or this recorder's link to it did
+                gone = (f" (its liveliness token left {left_early[name]:.1f} s into the recording, with no bye: it "
+                        f"died or the link to it was lost)" if name in left_early else "")
+                log.incomplete.append(f"{name}: {got} outputs, and no bye to say how many it sent{gone}")
             elif got < sent[name]:
                 log.incomplete.append(f"{name}: {got} of the {sent[name]} outputs it sent")
         if log.incomplete:
