@@ -21,13 +21,11 @@ from schemas.messages import Results
 
 MAX_INPUT_ROWS = 3  # extrapolation order 2 is the highest polynomial the master builds
 # Record bytes per block at most: a results message is JSON with the records in base64 (4/3 of
-# this, 42.7 kB, plus its envelope), and over Zenoh's low-latency transport (what `cosim launch`
-# uses) a message of 49100 bytes or more is lost, and every message after it on that link, the
-# link still counted as up (payloads of 49000 bytes: 5 of 5 arrived; 49100 and up: 0 of 5; tried
-# on two sealed sessions, zenoh 1.10.2). Without the cap a block of 256 paper records lost both
-# participants at step 0, and one of 64 records plus a step's 100 iterations (light_spindle's
-# max_iterations) would have; a participant with 3 x 20 inputs, 30 outputs and 40 observed
-# columns needs 94 kB for 64 records.
+# this, 42.7 kB, plus its envelope), under what Zenoh's low-latency transport (`cosim launch`'s)
+# carries in one message (cosim.transport.LOWLATENCY_MAX_BYTES, where the measurement is). Without
+# the cap a block of 256 paper records lost both participants at step 0, and one of 64 records
+# plus a step's 100 iterations (light_spindle's max_iterations) would have; a participant with
+# 3 x 20 inputs, 30 outputs and 40 observed columns needs 94 kB for 64 records.
 MAX_BLOCK_BYTES = 32_000
 SAVE, RESTORE = 1, 2
 _HEAD = struct.Struct("<qqiiqiiddd")  # the scalar fields of record_dtype, in order

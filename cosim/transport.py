@@ -47,9 +47,10 @@ DEFAULT_LEASE_S = 3.0  # zenoh's own default is 10 s; a link silent this long is
 # limit is 1 GiB, which lets one stranger's message take a gigabyte of a process's memory.
 MAX_MESSAGE_BYTES = 4 << 20
 # Zenoh's low-latency transport does not fragment (Zenoh issue 1087): a message whose frame passes
-# 48 KiB is lost, and every later one on that link with it, the link still "up" (measured here:
-# 49,100 bytes of payload arrive, 49,150 do not). A session on it refuses, in one line, any put
-# over this (payload and seal; the key expression and Zenoh's headers take the rest).
+# 48 KiB is lost, and every later one on that link with it, the link still "up" (measured here,
+# zenoh 1.10.2: unsealed, 49,100 bytes of payload arrive and 49,150 do not; with the 49-byte seal,
+# 49,000 and 49,100). A session on it refuses, in one line, any put over this (payload and seal;
+# the key expression and Zenoh's headers take the rest).
 LOWLATENCY_MAX_BYTES = 48_000
 MODES = ("peer", "client", "router")
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")

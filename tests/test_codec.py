@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import jsonschema
 import msgspec
@@ -141,25 +142,30 @@ def test_a_block_whose_bytes_do_not_match_its_declared_layout_is_refused(change:
         records.unpack(bad)
 
 
-def test_a_block_of_records_crosses_a_low_latency_link_whatever_the_participant(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Zenoh's low-latency transport (`cosim launch`'s) does not fragment: a message over its 64 KiB
-    batch closes the link. A block holds at most ``MAX_BLOCK_BYTES`` of records, so a full one of a
-    wide participant (3 x 20 inputs, 30 outputs, 40 observed columns; 64 of its records would be
-    94 kB encoded) and of the paper's robot both arrive, through real sessions on loopback."""
+def _linked_pair(run: str) -> tuple[Any, Any]:
+    """Two buses of run ``run`` (the run key of the tests) on one loopback link, once it is up."""
     from cosim import auth
     from cosim.transport import Bus, config, free_port
 
-    monkeypatch.setenv("COSIM_LOWLATENCY", "1")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     key = auth.load()
-    a = Bus("blk", config("peer", [endpoint], []), key)
-    b = Bus("blk", config("peer", [], [endpoint]), key)
+    a, b = Bus(run, config("peer", [endpoint], []), key), Bus(run, config("peer", [], [endpoint]), key)
+    deadline = time.monotonic() + 10
+    while a.connected_peers() == 0 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return a, b
+
+
+def test_a_block_of_records_crosses_a_low_latency_link_whatever_the_participant(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Zenoh's low-latency transport (`cosim launch`'s) does not fragment: a message over its 48 KiB
+    frame is lost with every one after it. A block holds at most ``MAX_BLOCK_BYTES`` of records, so a
+    full one of a wide participant (3 x 20 inputs, 30 outputs, 40 observed columns; 64 of its records
+    would be 94 kB encoded) and of the paper's robot both arrive, through real sessions on loopback."""
+    monkeypatch.setenv("COSIM_LOWLATENCY", "1")
+    a, b = _linked_pair("blk")
     try:
         got = b.receiver(b.key("wide", "results"), capacity=8)
         send = a.sender("wide", "results")
-        deadline = time.monotonic() + 10
-        while a.connected_peers() == 0 and time.monotonic() < deadline:
-            time.sleep(0.02)
         time.sleep(0.3)
         for sizes in ((20, 30, 40), (3, 6, 9)):
             buf = records.RecordBuffer("blk", "wide", "i", *sizes, 64)
@@ -188,21 +194,10 @@ def test_a_low_latency_session_refuses_in_one_line_what_its_transport_would_lose
     error naming the key, the size and the way out, before anything leaves: the link carries on."""
     import zenoh
 
-    from cosim import auth
-    from cosim.transport import LOWLATENCY_MAX_BYTES, Bus, MessageTooLargeError, config, free_port
+    from cosim.transport import LOWLATENCY_MAX_BYTES, MessageTooLargeError
 
     monkeypatch.setenv("COSIM_LOWLATENCY", "1")
-    key = auth.load()
-
-    def pair() -> tuple[Bus, Bus]:
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        a, b = Bus("big", config("peer", [endpoint], []), key), Bus("big", config("peer", [], [endpoint]), key)
-        deadline = time.monotonic() + 10
-        while a.connected_peers() == 0 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        return a, b
-
-    a, b = pair()
+    a, b = _linked_pair("big")
     try:  # the transport's own limit, without our bound: 49,200 bytes (unsealed, raw) and all after are lost
         got = b.receiver(b.key("w", "results"), capacity=8)
         time.sleep(0.3)
@@ -214,7 +209,7 @@ def test_a_low_latency_session_refuses_in_one_line_what_its_transport_would_lose
     finally:
         b.close()
         a.close()
-    a, b = pair()
+    a, b = _linked_pair("big")
     try:
         assert a.lowlatency and a.max_put == LOWLATENCY_MAX_BYTES
         got = b.receiver(b.key("w", "results"), capacity=8)
