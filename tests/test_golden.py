@@ -8,11 +8,19 @@ The hashes were recorded on the code before that refactoring, on the platform na
 numpy/numba (other SIMD paths, other libm): there the numeric cases skip, saying why, rather
 than fail. ``time_scales`` uses only + - * / and sqrt (correctly rounded everywhere), so it is
 checked on any platform.
+
+The accelerated schemes (Aitken's dot products, IQN-ILS's least squares) go through OpenBLAS,
+which picks its kernels for the CPU it finds at run time: their hashes are recorded per OpenBLAS
+core (``BLAS_RUNS``). The first were recorded on an Intel Xeon VM with AVX-512, whose core name
+was not logged (SkylakeX is the core OpenBLAS takes there); on 2026-12-17 the same VM came up on
+an AMD EPYC (AVX2, core Haswell), where every other hash held and these three did not, with
+the code unchanged. On a core with no hash recorded they skip, naming it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import hashlib
 import io
 import platform
@@ -42,16 +50,31 @@ RUNS = {
                                "7c1aa781cb71fad41de384a38e7f721215a4fda1d6bc705e91f30f5f2dadfcb8"),
     ("iterative", "none"): ("058042666f8b8024f4226adb388559b6380ca837833d4fadaa4440de4eec0503",
                             "eb019846c0811115308a8f3361fc5baa95e486338c93977c21d5a39905008427"),
-    ("iterative", "aitken"): ("76d502ae6161ac1e495a30d5d1b1e41137ee3fbd87817eefcd178876558cdab2",
-                              "ad3dfc10759e72b5468046e7f62f68fd48c0f2c62c0b7e7047be99a2910c8bfd"),
     ("iterative", "iqn-ils"): ("013e6b213f1fc6b05fcf664f2c6a5bc65f1bd5ba850bd50a1fe381f78461f319",
                                "b2f0038b43b3fedd511f61342d270d88b8827a210de9e5e272bc6fd311d93bae"),
     ("parallel-iterative", "none"): ("651ab6d00ee92b68fae77db848b54c08818fd4f9a20fb25345bff3771a4d1e53",
                                      "0b980b6083788ea8252cbe2b3931d73e6e3add22f9b59984729aa44bd7d421e7"),
-    ("parallel-iterative", "aitken"): ("bf842312bad6c887ac215c8f1b74163bd4d3d5dc11406f2f04d10012ba3a1909",
-                                       "b5afc59849dc289abb69cc4817006ef654354f7e9585f3f0f497ad6e572e66f4"),
-    ("parallel-iterative", "iqn-ils"): ("2aca5981750c97eba611a45d9d759ea029362bd966e0c139d4a9abf6b45987cd",
-                                        "8f669039fab4fd3cdd8775e532d980a03db967c86d1355d166ee2fe81c2fe2b9"),
+}
+# the same for the cases whose numbers pass through OpenBLAS, per OpenBLAS core (see above)
+BLAS_RUNS = {
+    ("iterative", "aitken"): {
+        "SkylakeX": ("76d502ae6161ac1e495a30d5d1b1e41137ee3fbd87817eefcd178876558cdab2",
+                     "ad3dfc10759e72b5468046e7f62f68fd48c0f2c62c0b7e7047be99a2910c8bfd"),
+        "Haswell": ("76d502ae6161ac1e495a30d5d1b1e41137ee3fbd87817eefcd178876558cdab2",
+                    "dd0f096eef67c693c3f1343fef9dc28bcee1a89763e2c471629634ebba8a9536"),
+    },
+    ("parallel-iterative", "aitken"): {
+        "SkylakeX": ("bf842312bad6c887ac215c8f1b74163bd4d3d5dc11406f2f04d10012ba3a1909",
+                     "b5afc59849dc289abb69cc4817006ef654354f7e9585f3f0f497ad6e572e66f4"),
+        "Haswell": ("f26a3ca597684150764e62ff1194abb9d2d4025197dac055d89c6170cd083d54",
+                    "4c93b72880ecca4047c5d36e2caf8462cbf840b64fffa41e8a35e5f92a4213b7"),
+    },
+    ("parallel-iterative", "iqn-ils"): {
+        "SkylakeX": ("2aca5981750c97eba611a45d9d759ea029362bd966e0c139d4a9abf6b45987cd",
+                     "8f669039fab4fd3cdd8775e532d980a03db967c86d1355d166ee2fe81c2fe2b9"),
+        "Haswell": ("2aca5981750c97eba611a45d9d759ea029362bd966e0c139d4a9abf6b45987cd",
+                    "d9dfb283130eed4a696dc3b3895a764183fd5792d8386e137ce04ede2367c2d6"),
+    },
 }
 MONO = "04a84338bd32498cfb91f1487aa477d3574fa272952830075095277354e361a1"  # cosim mono scenarios/short.toml
 FORCES = "38bb3e847d6e4f30de5a1122e15d6aa259d42c63b15397c262036cfdfc9eca46"  # cosim forces --revolutions 3
@@ -76,13 +99,44 @@ def _cli(*argv: str) -> None:
         assert main(list(argv)) == 0
 
 
-@same_platform
-@pytest.mark.parametrize(("scheme", "acceleration"), list(RUNS))
-def test_cosimulation_is_bit_identical(tmp_path: Path, scheme: str, acceleration: str) -> None:
+def openblas_core() -> str | None:
+    """The kernel set numpy's OpenBLAS chose for this CPU (``Haswell``, ``SkylakeX``, ...), if it says."""
+    libs = sorted((Path(np.__file__).parent.parent / "numpy.libs").glob("libscipy_openblas*.so"))
+    for lib in libs:
+        try:
+            dll = ctypes.CDLL(str(lib))
+        except OSError:
+            continue
+        for name in ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename"):
+            f = getattr(dll, name, None)
+            if f is not None:
+                f.restype = ctypes.c_char_p
+                return str(f().decode())
+    return None
+
+
+def _run_hashes(tmp_path: Path, scheme: str, acceleration: str) -> tuple[str, str]:
     out = tmp_path / "run"
     _cli("run", str(SHORT), "--out", str(out), "--quiet", "--set", "cosim.macro_step_s=1e-4",
          "--set", f"cosim.scheme={scheme}", "--set", f"cosim.acceleration={acceleration}")
-    assert (_sha256(out / "timeseries.npy"), _sha256(out / "iterations.npy")) == RUNS[scheme, acceleration]
+    return _sha256(out / "timeseries.npy"), _sha256(out / "iterations.npy")
+
+
+@same_platform
+@pytest.mark.parametrize(("scheme", "acceleration"), list(RUNS))
+def test_cosimulation_is_bit_identical(tmp_path: Path, scheme: str, acceleration: str) -> None:
+    assert _run_hashes(tmp_path, scheme, acceleration) == RUNS[scheme, acceleration]
+
+
+@same_platform
+@pytest.mark.parametrize(("scheme", "acceleration"), list(BLAS_RUNS))
+def test_accelerated_cosimulation_is_bit_identical(tmp_path: Path, scheme: str, acceleration: str) -> None:
+    core = openblas_core()
+    recorded = BLAS_RUNS[scheme, acceleration]
+    if core not in recorded:
+        pytest.skip(f"hashes recorded for OpenBLAS cores {sorted(recorded)}, this one is {core}: its kernels may "
+                    f"round otherwise")
+    assert _run_hashes(tmp_path, scheme, acceleration) == recorded[core]
 
 
 @same_platform
