@@ -84,15 +84,25 @@ def extrapolation_coeffs(history: deque[np.ndarray], order: int) -> np.ndarray:
     """Polynomial in s = (t - t_n)/h through the last ``order + 1`` macro-point values (newest
     first in ``history``); lower order while the history is short."""
     order = min(order, len(history) - 1)
-    y0 = history[0]
-    c = np.empty((order + 1, y0.shape[0]))
-    c[0] = y0
-    if order == 1:
-        np.subtract(y0, history[1], out=c[1])
-    elif order == 2:
-        y1, y2 = history[1], history[2]
-        c[1] = 1.5 * y0 - 2.0 * y1 + 0.5 * y2
-        c[2] = 0.5 * y0 - y1 + 0.5 * y2
+    if order == 0:
+        return history[0][None, :].copy()
+    return _extrapolate(history[0], history[1], history[order], order)
+
+
+@njit(cache=True)
+def _extrapolate(y0: np.ndarray, y1: np.ndarray, y2: np.ndarray, order: int) -> np.ndarray:  # pragma: no cover
+    """:func:`extrapolation_coeffs` of order 1 (``y2`` unused) or 2 in one call (every copy of the
+    algorithm makes one per source and step), each value in numpy's order of operations:
+    ``y0 - y1``; ``1.5 y0 - 2 y1 + 0.5 y2`` and ``0.5 y0 - y1 + 0.5 y2`` from the left."""
+    n = y0.shape[0]
+    c = np.empty((order + 1, n))
+    for j in range(n):
+        c[0, j] = y0[j]
+        if order == 1:
+            c[1, j] = y0[j] - y1[j]
+        else:
+            c[1, j] = 1.5 * y0[j] - 2.0 * y1[j] + 0.5 * y2[j]
+            c[2, j] = 0.5 * y0[j] - y1[j] + 0.5 * y2[j]
     return c
 
 
@@ -136,8 +146,9 @@ def port_residuals(out: np.ndarray, offset: int, y: np.ndarray, ref: np.ndarray,
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) the kernel before stepping: not inside a step's deadline."""
+    """Compile (or load from the cache) the kernels before stepping: not inside a step's deadline."""
     port_residuals(np.zeros(1), 0, np.zeros(1), np.zeros(1), np.ones(1), 0.0, np.zeros(1, np.int64))
+    _extrapolate(np.zeros(1), np.zeros(1), np.zeros(1), 1)
 
 
 def worse(a: float, b: float) -> float:

@@ -128,7 +128,6 @@ class PointMass(Participant):
         self.state = state
         self.step_index = 0
         self._saved = (self.state.copy(), 0)
-        self._out = np.empty(6)
         self._work = np.zeros(1)
 
     @abstractmethod
@@ -136,9 +135,7 @@ class PointMass(Participant):
         """Integrate ``state`` over n_micro micro steps from ``step``; ``coeffs`` contiguous float64."""
 
     def _outputs(self) -> np.ndarray:
-        self._out[:3] = self.state[0]
-        self._out[3:] = self.state[1]
-        return self._out.copy()
+        return self.state.flatten()  # position then velocity: a fresh copy in one call (every turn)
 
     def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
         return self._outputs()

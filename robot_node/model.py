@@ -80,6 +80,22 @@ def base_motion(t, traj):
     return x0 + v * ramp + v * cruise, 0.0, 0.0
 
 
+@njit(cache=True)
+def robot_observe(out, state, t, traj):
+    """The observed columns (``RobotParticipant.columns``) at time t into ``out``: the robot's
+    deflection from the commanded base (q1-q3), the base (q4-q6), the velocity. One call: it runs
+    after every turn of a distributed step."""
+    base = base_motion(t, traj)[0]
+    out[0] = state[0, 0] - base
+    out[1] = state[0, 1]
+    out[2] = state[0, 2]
+    out[3] = base
+    out[4] = 0.0
+    out[5] = 0.0
+    for ax in range(3):
+        out[6 + ax] = state[1, ax]
+
+
 def trajectory_end(traj: np.ndarray) -> float:
     """Time at which the base is back at rest."""
     return float(traj[T_T0] + 2 * traj[T_RAMP] + traj[T_CRUISE])

@@ -6,7 +6,7 @@ import numpy as np
 
 from cosim.participant import PointMass, Port
 from cosim.scenario import Scenario
-from robot_node.model import RobotParams, base_motion, initial_state, robot_advance
+from robot_node.model import RobotParams, initial_state, robot_advance, robot_observe
 
 
 class RobotParticipant(PointMass):
@@ -28,8 +28,4 @@ class RobotParticipant(PointMass):
                       self._work)
 
     def observe(self, out: np.ndarray) -> None:
-        base = base_motion(self.step_index * self.micro_step, self.params.trajectory)[0]
-        out[:3] = self.state[0]
-        out[0] -= base
-        out[3:6] = (base, 0.0, 0.0)
-        out[6:9] = self.state[1]
+        robot_observe(out, self.state, self.step_index * self.micro_step, self.params.trajectory)

@@ -177,6 +177,28 @@ def workpiece_advance(state, step, n, dt, mt, kc, dc, mw, kw, dw, cp, psi, lagcs
     work[0] = w
 
 
+@njit(cache=True)
+def workpiece_observe(out, state, last_input, coeffs, take_coeffs, fc, force, omega, step_index, dt):
+    """The observed columns (``WorkpieceParticipant.columns``, in that order) into ``out``. With
+    ``take_coeffs``, the inputs at the end of the step just taken (its input polynomial at s = 1:
+    the coefficients summed, row after row as numpy's ``sum(axis=0)`` adds them) go to
+    ``last_input`` first. One call instead of seven numpy ones: it runs after every turn of the
+    participant that is the critical path of a distributed step (bench/turn_profile.py)."""
+    if take_coeffs:
+        for j in range(last_input.shape[0]):
+            v = coeffs[0, j]
+            for i in range(1, coeffs.shape[0]):
+                v += coeffs[i, j]
+            last_input[j] = v
+    for ax in range(3):
+        out[ax] = state[S_XW, ax]
+        out[3 + ax] = state[S_XT, ax] - last_input[ax]
+        out[6 + ax] = fc[ax]
+        out[9 + ax] = force[ax]
+    out[12] = (omega * step_index * dt) % (2.0 * np.pi)
+    out[13] = fc[3]
+
+
 def initial_state(robot_position: np.ndarray) -> np.ndarray:
     """Tool tip at the robot's spindle point (spring relaxed), workpiece at rest, no force."""
     s = np.zeros((5, 3))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from cosim.participant import Participant, Port
@@ -18,6 +16,7 @@ from workpiece_node.model import (
     coupling_force,
     initial_state,
     workpiece_advance,
+    workpiece_observe,
 )
 
 # With workpiece.mount = "fixture": the fixture's motion in, the force on it out (after the robot's).
@@ -52,6 +51,8 @@ class WorkpieceParticipant(Participant):
         self._work = np.zeros(1)
         self._misses = np.zeros(1)  # chip-search misses over the accepted steps (restored with the state)
         self._coeffs: np.ndarray | None = None
+        self._no_coeffs = np.zeros((1, len(self.last_input)))  # what observe is given without them (one signature)
+        self._omega = float(cutter.params[P_OMEGA])
         self._args: tuple = ()
         self._saved: tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
@@ -138,12 +139,6 @@ class WorkpieceParticipant(Participant):
         return float(self._work[0])
 
     def observe(self, out: np.ndarray) -> None:
-        if self._coeffs is not None:
-            self.last_input[:] = self._coeffs.sum(axis=0)
-            self._coeffs = None
-        out[:3] = self.state[S_XW]
-        out[3:6] = self.state[S_XT] - self.last_input[:3]
-        out[6:9] = self.fc[:3]
-        out[9:12] = self.force
-        out[12] = (self.cutter.params[P_OMEGA] * self.step_index * self.micro_step) % (2.0 * math.pi)
-        out[13] = self.fc[3]
+        coeffs, self._coeffs = self._coeffs, None
+        workpiece_observe(out, self.state, self.last_input, self._no_coeffs if coeffs is None else coeffs,
+                          coeffs is not None, self.fc, self.force, self._omega, self.step_index, self.micro_step)
