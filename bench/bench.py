@@ -232,7 +232,10 @@ def remeasure(out: Path, part: str, measure: Callable[[], object], note: Callabl
     res = json.loads(out.read_text(encoding="utf-8"))
     res[part] = measure()
     res[f"{part}_date"] = datetime.now(UTC).isoformat()
+    res[f"{part}_cpu"] = cpu_model()
     day = res[f"{part}_date"][:10]
+    if res[f"{part}_cpu"] != res["cpu"]:  # the VM may come up on another host: say on which
+        day += f" on {res[f'{part}_cpu']}"
     res["command"] = note(day) if replace else _merged(res["command"], note(day))
     res["markdown"] = table(res)
     print(res["markdown"])

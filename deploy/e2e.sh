@@ -144,6 +144,15 @@ teardown() {
         fi
     fi
     if [ -n "$BEFORE" ]; then
+        # directories dockerd and containerd make under /run whatever their roots are (plugin
+        # discovery, the shims' sockets): removed if this run made them and left them empty
+        local made
+        for made in /run/docker:plugins /run/containerd:s; do
+            local top=${made%%:*} sub=${made#*:}
+            if ! grep -qxF "$top" <<<"$BEFORE" && [ -d "$top" ] && rmdir "$top/$sub" "$top" 2>/dev/null; then
+                say "made by the daemon, empty, removed: $top"
+            fi
+        done
         local after
         after=$(host_state)
         if [ "$after" != "$BEFORE" ]; then
