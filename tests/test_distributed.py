@@ -184,7 +184,7 @@ def test_a_second_participant_with_the_same_name_is_refused(procs: Procs, tmp_pa
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out"
     # long enough for a twin to start mid-run
-    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.3")
+    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=2e-5", "scenario.duration_s=0.3")
     ps = start_run(procs, "dup", out, *sets, endpoint=endpoint)
     wait_for(lambda: _stepping(out), 120, "the run to step")
     twin = procs.start("twin", "-m", "robot_node", "--run", "dup", "--connect", endpoint)
@@ -216,13 +216,18 @@ def test_handshake_refuses_a_bad_announcement(problem: str, procs: Procs, tmp_pa
         if problem == "schema":
             payload = codec.encode(ann).replace(f'"schema_version":{SCHEMA_VERSION}'.encode(),
                                                 f'"schema_version":{SCHEMA_VERSION + 1}'.encode())
-            bus.put(bus.key("robot", "announce"), payload)
         else:
             procs.start("workpiece", "-m", "workpiece_node", "--run", "hs", "--connect", endpoint)
             bad = Announce(**{**{f: getattr(ann, f) for f in ann.__struct_fields__},
                               "outputs": [Port("position", "mm", 3), Port("velocity", "m/s", 3)]})
-            bus.put(bus.key("robot", "announce"), codec.encode(bad))
-        assert master.wait(timeout=40) == 2
+            payload = codec.encode(bad)
+        # again until the master answers: a put made before the link is up reaches no one (on a slow
+        # machine the link took longer than the second above), and the master acts on the first it gets
+        deadline = time.monotonic() + 40
+        while master.poll() is None and time.monotonic() < deadline:
+            bus.put(bus.key("robot", "announce"), payload)
+            time.sleep(0.2)
+        assert master.wait(timeout=5) == 2
     finally:
         bus.close()
     err = procs.log("master").strip().splitlines()[-1]

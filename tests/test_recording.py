@@ -431,7 +431,7 @@ def test_a_bus_recorder_that_missed_outputs_says_so(tmp_path: Path) -> None:
 
     try:
         start("-m", "master_node", str(SHORT), "--out", str(tmp_path / "out"), "--run", "late", "--listen", endpoint,
-              "--quiet", "--set", "cosim.macro_step_s=1e-5", "--set", "cosim.scheme=jacobi",
+              "--quiet", "--set", "cosim.macro_step_s=2e-5", "--set", "cosim.scheme=jacobi",
               "--set", "scenario.duration_s=0.3")
         whole = recorder("whole.mcap")
         own = f"tcp/127.0.0.1:{free_port()}"
@@ -452,7 +452,7 @@ def test_a_bus_recorder_that_missed_outputs_says_so(tmp_path: Path) -> None:
     code, out = said["late"]
     assert code == 1, out
     line = next((x for x in out.splitlines() if x.startswith("error: ")), out)
-    assert "late.mcap is incomplete: robot: " in line and "of the 30000 outputs it sent" in line, line
+    assert "late.mcap is incomplete: robot: " in line and "of the 15000 outputs it sent" in line, line
     with open(tmp_path / "late.mcap", "rb") as fh:
         meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
     assert meta["recording"]["complete"] == "false" and "workpiece: " in meta["recording"]["missing"]

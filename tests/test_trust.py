@@ -30,7 +30,7 @@ from cosim.transport import ConfigError, free_port, process_config
 
 ROGUE = Path(__file__).with_name("rogue.py")
 # iterative: replays of earlier iterations meet the outputs' (step, iteration) order
-SETS = ("cosim.scheme=iterative", "cosim.macro_step_s=1e-5", "scenario.duration_s=0.15")  # into the cut
+SETS = ("cosim.scheme=iterative", "cosim.macro_step_s=2e-5", "scenario.duration_s=0.15")  # into the cut
 
 
 @pytest.fixture
@@ -68,8 +68,13 @@ def _attacked_run(procs: Procs, tmp_path: Path, run: str, sets: tuple[str, ...],
     port = int(endpoint.rsplit(":", 1)[1])
     wait_for(lambda: _listening(port), 60, "the master to listen")
     time.sleep(0.5)
+    own = f"tcp/127.0.0.1:{free_port()}"  # the robot's listener, which the workpiece connects to
+    own_wp = f"tcp/127.0.0.1:{free_port()}"
     if record is not None:
-        procs.start("recorder", "-m", "cosim.cli", "record", "--run", run, "--connect", endpoint, "--out", str(record))
+        # wired to each participant too, as docs/protocol.md says a recorder should be: a link that
+        # gossip made is never dialled again once the flood has starved it past its lease (seen here)
+        procs.start("recorder", "-m", "cosim.cli", "record", "--run", run, "--connect", endpoint, "--connect", own,
+                    "--connect", own_wp, "--out", str(record))
         wait_for(lambda: "recording run" in procs.log("recorder"), 60, "the recorder to be ready")
     rss = [_rss_mb(master.pid)] * 2  # the master's resident memory before the rogue, and after its flood
     rogue = procs.start("rogue", str(ROGUE), run, endpoint, str(seconds), str(SHORT))
@@ -78,11 +83,10 @@ def _attacked_run(procs: Procs, tmp_path: Path, run: str, sets: tuple[str, ...],
         wait_for(lambda: "flooded" in procs.log("rogue"), 60, "the rogue's flood")
         time.sleep(0.5)
         rss[1] = _rss_mb(master.pid)
-    own = f"tcp/127.0.0.1:{free_port()}"
     ps = {"master": master,
           "robot": procs.start("robot", "-m", "robot_node", "--run", run, "--connect", endpoint, "--listen", own),
           "workpiece": procs.start("workpiece", "-m", "workpiece_node", "--run", run, "--connect", endpoint,
-                                   "--connect", own)}
+                                   "--connect", own, "--listen", own_wp)}
     deadline = time.monotonic() + 240
     while master.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
