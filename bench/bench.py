@@ -236,7 +236,9 @@ def remeasure(out: Path, part: str, measure: Callable[[], object], note: Callabl
     day = res[f"{part}_date"][:10]
     if res[f"{part}_cpu"] != res["cpu"]:  # the VM may come up on another host: say on which
         day += f" on {res[f'{part}_cpu']}"
-    res["command"] = note(day) if replace else _merged(res["command"], note(day))
+    # ``replace``: the head clause (what ran the rest) is replaced, the other parts' clauses kept
+    res["command"] = ("; ".join([note(day), *res["command"].split("; ")[1:]]) if replace
+                      else _merged(res["command"], note(day)))
     res["markdown"] = table(res)
     print(res["markdown"])
     out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
