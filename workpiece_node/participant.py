@@ -52,7 +52,6 @@ class WorkpieceParticipant(Participant):
         self._misses = np.zeros(1)  # chip-search misses over the accepted steps (restored with the state)
         self._coeffs: np.ndarray | None = None
         self._no_coeffs = np.zeros((1, len(self.last_input)))  # what observe is given without them (one signature)
-        self._omega = float(cutter.params[P_OMEGA])
         self._args: tuple = ()
         self._saved: tuple[np.ndarray, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
@@ -141,4 +140,5 @@ class WorkpieceParticipant(Participant):
     def observe(self, out: np.ndarray) -> None:
         coeffs, self._coeffs = self._coeffs, None
         workpiece_observe(out, self.state, self.last_input, self._no_coeffs if coeffs is None else coeffs,
-                          coeffs is not None, self.fc, self.force, self._omega, self.step_index, self.micro_step)
+                          coeffs is not None, self.fc, self.force, self.cutter.params[P_OMEGA], self.step_index,
+                          self.micro_step)
