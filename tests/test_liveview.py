@@ -4,6 +4,7 @@ read back from the viewer's own files, on loopback only."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -162,8 +163,12 @@ def test_compare_reads_recordings_and_directories_alike(tmp_path: Path, mono: Pa
 def test_connect_sink_delivers_the_recorded_values(tmp_path: Path, mono: Path) -> None:
     port = free_port()
     rrd = tmp_path / "connected.rrd"
+    # The `rerun` script runs the viewer's binary as its child and SIGKILLs it on SIGINT (a cut .rrd),
+    # and where the test runner ignores SIGINT (a background job) both inherit that: so the binary
+    # gets the default SIGINT and the signal itself, in a group of their own that is killed after.
     server = subprocess.Popen(["rerun", "--save", str(rrd), "--bind", "127.0.0.1", "--port", str(port)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV, start_new_session=True,
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 20
         while not listening_on(port):
@@ -171,12 +176,15 @@ def test_connect_sink_delivers_the_recorded_values(tmp_path: Path, mono: Path) -
             time.sleep(0.1)
         cosim("replay", str(mono / "run.mcap"), "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy")
     finally:
-        server.send_signal(signal.SIGINT)
+        for child in psutil.Process(server.pid).children(recursive=True) or [psutil.Process(server.pid)]:
+            child.send_signal(signal.SIGINT)
         try:
             server.wait(timeout=20)
         except subprocess.TimeoutExpired:
-            server.kill()
+            os.killpg(server.pid, signal.SIGKILL)
             server.wait(timeout=10)
+        with contextlib.suppress(ProcessLookupError):  # the binary, should it outlive the script
+            os.killpg(server.pid, signal.SIGKILL)
     npy = np.load(mono / "timeseries.npy")
     plots = rrd_scalars(rrd)
     for entity, col in (("/dofs/q7", "q7_m"), ("/fig6_robot_deflection/y_q2", "q2_m"),

@@ -1,6 +1,6 @@
 """The step deadline on a loaded machine (issue 12): no false abort with 8 CPU hogs on the cores,
 and a stopped participant still named within about 2 s. Slow (a minute or more): marked ``load``,
-which the default run skips; run with ``python -m pytest -m load -s tests/test_load.py`` (``-s``
+which the default run skips; run with ``python -m pytest -n 0 -m load -s tests/test_load.py`` (``-s``
 prints the measured times).
 """
 

@@ -432,13 +432,15 @@ def test_a_bus_recorder_that_missed_outputs_says_so(tmp_path: Path) -> None:
     try:
         start("-m", "master_node", str(SHORT), "--out", str(tmp_path / "out"), "--run", "late", "--listen", endpoint,
               "--quiet", "--set", "cosim.macro_step_s=2e-5", "--set", "cosim.scheme=jacobi",
-              "--set", "scenario.duration_s=0.3")
+              "--set", "scenario.duration_s=0.5")
         whole = recorder("whole.mcap")
         own = f"tcp/127.0.0.1:{free_port()}"
         for role, wire in (("robot", ["--listen", own]), ("workpiece", ["--connect", own])):
             start("-m", f"{role}_node", "--run", "late", "--connect", endpoint, *wire)
         deadline = time.monotonic() + 120
-        while (tmp_path / "whole.mcap").stat().st_size < 1_000_000:  # stepping for a while
+        # stepping (its first chunk written): on a loaded machine the late recorder takes seconds to
+        # start and link, and the 25000 steps left it time enough where 15000 from 1 MB on did not
+        while (tmp_path / "whole.mcap").stat().st_size < 100_000:
             assert time.monotonic() < deadline, "recording did not grow"
             time.sleep(0.05)
         late = recorder("late.mcap")
@@ -452,7 +454,7 @@ def test_a_bus_recorder_that_missed_outputs_says_so(tmp_path: Path) -> None:
     code, out = said["late"]
     assert code == 1, out
     line = next((x for x in out.splitlines() if x.startswith("error: ")), out)
-    assert "late.mcap is incomplete: robot: " in line and "of the 15000 outputs it sent" in line, line
+    assert "late.mcap is incomplete: robot: " in line and "of the 25000 outputs it sent" in line, line
     with open(tmp_path / "late.mcap", "rb") as fh:
         meta = {m.name: dict(m.metadata) for m in make_reader(fh).iter_metadata()}
     assert meta["recording"]["complete"] == "false" and "workpiece: " in meta["recording"]["missing"]

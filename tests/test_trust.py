@@ -148,11 +148,14 @@ def test_every_forged_replayed_or_flooded_message_is_refused(procs: Procs, tmp_p
     assert attempts and max(attempts.values()) == 1, attempts.most_common(3)
     # Each participant's outputs as many times as it sent them; or, if the recorder's links lost some
     # under the flood (seen now and then: the run itself bit-identical, a tail of one participant's
-    # outputs and records missing, its bye there), the recorder says exactly which and how many.
+    # outputs and records missing), the recorder says which and how many: against its bye, or, where
+    # the link was lost for good before the bye (its lease starved past 3 s), that it has none.
     said = next((x for x in procs.log("recorder").splitlines() if " is incomplete: " in x), "")
     for name in ("robot", "workpiece"):
         got, sent = sum(1 for a in attempts if a[0] == name), summary["participants"][name]["bye"]["commands"]
-        assert got == sent or f"{name}: {got} of the {sent} outputs it sent" in said, (name, got, sent, said)
+        assert got <= sent, (name, got, sent)
+        assert (got == sent or f"{name}: {got} of the {sent} outputs it sent" in said
+                or f"{name}: {got} outputs, and no bye to say how many it sent" in said), (name, got, sent, said)
     recorder = next(p for p in procs.procs if "record" in p.args)  # type: ignore[operator]
     assert recorder.wait(timeout=30) == (1 if said else 0)
 
