@@ -3,7 +3,9 @@ in a private file that every process the tests start finds in COSIM_KEY_FILE."""
 
 from __future__ import annotations
 
+import fcntl
 import os
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -25,13 +27,32 @@ def run_key(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         os.environ["COSIM_KEY_FILE"] = before
 
 
-# The modules that take longest (seconds on the 2-core VM, serial, 2026-12-17), first: with two
-# workers taking a module each at a time (pyproject's addopts), the run ends when the last module
-# does, so the long ones go out while there is still other work to pair them with.
-LONGEST_FIRST = ("test_deploy", "test_distributed", "test_recording", "test_interrupts", "test_trust", "test_report",
-                 "test_cosim", "test_liveview", "test_damaged", "test_mistakes", "test_fmu")
+
+def pytest_configure(config: pytest.Config) -> None:
+    # One lock file for the controller and its xdist workers (they inherit the environment).
+    if not hasattr(config, "workerinput") and "COSIM_TEST_LOCK" not in os.environ:
+        os.environ["COSIM_TEST_LOCK"] = str(Path(tempfile.mkdtemp(prefix="cosim-tests-")) / "cores.lock")
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.module.__name__ if item.module else "", len(rank)))
+@pytest.fixture(autouse=True)
+def share_the_cores(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Two workers run two tests at once (pyproject's addopts), except a test marked ``alone``:
+    it checks what a run does in time (a process started mid-run, a recorder that keeps up, a
+    loss seen within 2 s), and beside another test's processes on two cores it measured the
+    other test instead (seen: a twin that took 15 s to start, after the run it was to join had
+    ended). So every test holds a shared lock on one file, and an ``alone`` one the exclusive lock;
+    a second file, held while a lock is taken, lets a waiting ``alone`` test in before the shared
+    holders that come after it (else the other worker's next tests could keep it out to the end)."""
+    path = os.environ.get("COSIM_TEST_LOCK")
+    if not path:
+        yield
+        return
+    alone = request.node.get_closest_marker("alone") is not None
+    with open(path + ".turn", "a") as turn, open(path, "a") as cores:
+        fcntl.flock(turn, fcntl.LOCK_EX)
+        fcntl.flock(cores, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        fcntl.flock(turn, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(cores, fcntl.LOCK_UN)

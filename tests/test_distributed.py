@@ -153,6 +153,7 @@ def _stepping(out: Path) -> bool:
     return path.exists() and path.stat().st_size > 4096 * 8 * 24
 
 
+@pytest.mark.alone
 @pytest.mark.parametrize("fault", ["kill", "hang"])
 def test_a_lost_participant_aborts_the_run_within_2_s(fault: str, procs: Procs, tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -180,6 +181,7 @@ def test_a_lost_participant_aborts_the_run_within_2_s(fault: str, procs: Procs, 
     assert summary["status"] == "aborted" and name in summary["reason"]
 
 
+@pytest.mark.alone
 def test_a_second_participant_with_the_same_name_is_refused(procs: Procs, tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out"

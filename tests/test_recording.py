@@ -408,6 +408,7 @@ def test_bad_blocks_and_unredrivable_recordings_give_one_line_and_exit_2(tmp_pat
                                                                                                         proc.stderr)
 
 
+@pytest.mark.alone
 def test_a_bus_recorder_that_missed_outputs_says_so(tmp_path: Path) -> None:
     """Two ``cosim record`` beside one run started by hand: the one there from the start has every
     participant's outputs (as many as each bye says it sent) and exits 0; the one started mid-run

@@ -108,6 +108,7 @@ def test_a_stranger_without_the_key_cannot_link_to_the_run(procs: Procs, tmp_pat
     assert summary["authenticated"] and not summary["attacked"]
 
 
+@pytest.mark.alone
 def test_every_forged_replayed_or_flooded_message_is_refused(procs: Procs, tmp_path: Path,
                                                               monkeypatch: pytest.MonkeyPatch) -> None:
     """Forged init, start, outputs, stop and error; announcing as the workpiece first; squatted
