@@ -389,6 +389,7 @@ LONG_SETS = "cosim.macro_step_s=1e-5 cosim.scheme=iterative"  # a long run: the 
 LEASE_S = 3.0  # docker-compose.yml's COSIM_LEASE_S default
 
 
+@pytest.mark.alone
 @pytest.mark.parametrize("fault", ["router-killed", "router-unplugged", "workpiece-hung"])
 def test_router_loss_drill(fault: str, hosts: Hosts, warm: None, tmp_path: Path) -> None:
     run = f"drill{os.getpid()}"
