@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -28,10 +29,21 @@ def run_key(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 
 
+_LOCK_DIR: list[Path] = []  # made by this (controlling) process, removed when it ends
+
+
 def pytest_configure(config: pytest.Config) -> None:
     # One lock file for the controller and its xdist workers (they inherit the environment).
     if not hasattr(config, "workerinput") and "COSIM_TEST_LOCK" not in os.environ:
-        os.environ["COSIM_TEST_LOCK"] = str(Path(tempfile.mkdtemp(prefix="cosim-tests-")) / "cores.lock")
+        _LOCK_DIR.append(Path(tempfile.mkdtemp(prefix="cosim-tests-")))
+        os.environ["COSIM_TEST_LOCK"] = str(_LOCK_DIR[0] / "cores.lock")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    for path in _LOCK_DIR:  # the workers are gone by now
+        os.environ.pop("COSIM_TEST_LOCK", None)
+        shutil.rmtree(path, ignore_errors=True)
+    _LOCK_DIR.clear()
 
 
 @pytest.fixture(autouse=True)
