@@ -28,22 +28,23 @@ def run_key(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         os.environ["COSIM_KEY_FILE"] = before
 
 
-
-_LOCK_DIR: list[Path] = []  # made by this (controlling) process, removed when it ends
+_lock_dir: Path | None = None  # made by the controlling process (not an xdist worker), removed at its end
 
 
 def pytest_configure(config: pytest.Config) -> None:
     # One lock file for the controller and its xdist workers (they inherit the environment).
+    global _lock_dir
     if not hasattr(config, "workerinput") and "COSIM_TEST_LOCK" not in os.environ:
-        _LOCK_DIR.append(Path(tempfile.mkdtemp(prefix="cosim-tests-")))
-        os.environ["COSIM_TEST_LOCK"] = str(_LOCK_DIR[0] / "cores.lock")
+        _lock_dir = Path(tempfile.mkdtemp(prefix="cosim-tests-"))
+        os.environ["COSIM_TEST_LOCK"] = str(_lock_dir / "cores.lock")
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    for path in _LOCK_DIR:  # the workers are gone by now
+    global _lock_dir
+    if _lock_dir is not None:  # the workers are gone by now
         os.environ.pop("COSIM_TEST_LOCK", None)
-        shutil.rmtree(path, ignore_errors=True)
-    _LOCK_DIR.clear()
+        shutil.rmtree(_lock_dir, ignore_errors=True)
+        _lock_dir = None
 
 
 @pytest.fixture(autouse=True)
@@ -55,10 +56,7 @@ def share_the_cores(request: pytest.FixtureRequest) -> Iterator[None]:
     ended). So every test holds a shared lock on one file, and an ``alone`` one the exclusive lock;
     a second file, held while a lock is taken, lets a waiting ``alone`` test in before the shared
     holders that come after it (else the other worker's next tests could keep it out to the end)."""
-    path = os.environ.get("COSIM_TEST_LOCK")
-    if not path:
-        yield
-        return
+    path = os.environ["COSIM_TEST_LOCK"]
     alone = request.node.get_closest_marker("alone") is not None
     with open(path + ".turn", "a") as turn, open(path, "a") as cores:
         fcntl.flock(turn, fcntl.LOCK_EX)

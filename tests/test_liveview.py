@@ -178,13 +178,11 @@ def test_connect_sink_delivers_the_recorded_values(tmp_path: Path, mono: Path) -
     finally:
         for child in psutil.Process(server.pid).children(recursive=True) or [psutil.Process(server.pid)]:
             child.send_signal(signal.SIGINT)
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             server.wait(timeout=20)
-        except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):  # whatever of the group is left (the binary, or both)
             os.killpg(server.pid, signal.SIGKILL)
-            server.wait(timeout=10)
-        with contextlib.suppress(ProcessLookupError):  # the binary, should it outlive the script
-            os.killpg(server.pid, signal.SIGKILL)
+        server.wait(timeout=10)
     npy = np.load(mono / "timeseries.npy")
     plots = rrd_scalars(rrd)
     for entity, col in (("/dofs/q7", "q7_m"), ("/fig6_robot_deflection/y_q2", "q2_m"),
