@@ -185,10 +185,11 @@ def test_a_lost_participant_aborts_the_run_within_2_s(fault: str, procs: Procs, 
 def test_a_second_participant_with_the_same_name_is_refused(procs: Procs, tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out"
-    # long enough for a twin to start mid-run
-    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=2e-5", "scenario.duration_s=0.3")
+    # Long enough for a twin to start mid-run: started once the robot has joined, it announced
+    # only after a run of 15000 steps (9 s) had ended, with that run's processes on both cores
+    sets = ("cosim.scheme=gauss-seidel", "cosim.macro_step_s=2e-5", "scenario.duration_s=0.4")
     ps = start_run(procs, "dup", out, *sets, endpoint=endpoint)
-    wait_for(lambda: _stepping(out), 120, "the run to step")
+    wait_for(lambda: "robot joined" in procs.log("master-dup"), 120, "the robot to join")
     twin = procs.start("twin", "-m", "robot_node", "--run", "dup", "--connect", endpoint)
     assert twin.wait(timeout=30) == 3
     assert "already in run 'dup'" in procs.log("twin")
