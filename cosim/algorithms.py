@@ -80,6 +80,10 @@ class StepStats:
     converged: bool
 
 
+NO_INPUTS = np.zeros((1, 0))  # what a participant that does not take inputs is handed (read-only)
+NO_INPUTS.flags.writeable = False
+
+
 def extrapolation_coeffs(history: deque[np.ndarray], order: int) -> np.ndarray:
     """Polynomial in s = (t - t_n)/h through the last ``order + 1`` macro-point values (newest
     first in ``history``); lower order while the history is short."""
@@ -182,16 +186,20 @@ class Master:
                                 np.cumsum([0] + [len(p.outputs) for p in self.order[:-1]]).tolist(), strict=True))
         # (participant, name, the one source that feeds all its inputs in order or None), declared
         # and stepping order: the paper's pair takes the short way, no assembly of inputs
-        self._plan = [(p, p.name, self.wiring.whole[p.name]) for p in self.participants]
+        self._plan = [(p, p.name, self.wiring.whole[p.name], p.takes_inputs) for p in self.participants]
+        # the sources whose extrapolation some participant here takes (a jacobi step makes no other)
+        self._taken = tuple(s for s in self.wiring.feeding
+                            if any(p.takes_inputs and s in self.wiring.sources[p.name] for p in self.participants))
         # a sweep in the order begins each participant as soon as the ones before it that feed it
         # have ended, not all the ones before it: two that do not feed each other step at once
         # (a hop less per sweep on the data plane); the values are the same either way
         at = {p.name: i for i, p in enumerate(self.order)}
         self._sweep_plan = [(p, p.name, self.wiring.whole[p.name],
-                             [q for q in self.order if at[q.name] < at[p.name] and q.name in self.wiring.sources[p.name]])
+                             [q for q in self.order if at[q.name] < at[p.name] and q.name in self.wiring.sources[p.name]],
+                             p.takes_inputs)
                             for p in self.order]
         ends: list[str] = []
-        for _, _, _, needs in self._sweep_plan:
+        for _, _, _, needs, _ in self._sweep_plan:
             ends += [q.name for q in needs if q.name not in ends]
         ends += [p.name for p in self.order if p.name not in ends]
         self._reorder = ends != [p.name for p in self.order]  # the outputs come in another order than the order
@@ -255,11 +263,11 @@ class Master:
                coeffs: Callable[[str, str | None], np.ndarray]) -> None:
         """One Gauss-Seidel pass in the order, into ``fresh`` (name -> outputs): a participant's
         inputs from one before it are that one's fresh outputs (``coeffs`` reads ``fresh``)."""
-        for p, name, whole, needs in self._sweep_plan:
+        for p, name, whole, needs, takes in self._sweep_plan:
             for q in needs:
                 if q.name not in fresh:
                     fresh[q.name] = q.end_step()
-            p.begin_step(step, n, coeffs(name, whole))
+            p.begin_step(step, n, coeffs(name, whole) if takes else NO_INPUTS)
         for p in self.order:
             if p.name not in fresh:
                 fresh[p.name] = p.end_step()
@@ -275,9 +283,9 @@ def _stack(parts: list[np.ndarray]) -> np.ndarray:
 class Jacobi(Master):
     def advance(self) -> StepStats:
         n = self.cfg.n_micro
-        made = {s: self._extrapolated(s) for s in self.wiring.feeding}
-        coeffs = [made[whole] if whole is not None else self.wiring.inputs(name, made.__getitem__)
-                  for _, name, whole in self._plan]
+        made = {s: self._extrapolated(s) for s in self._taken}
+        coeffs = [NO_INPUTS if not takes else made[whole] if whole is not None else
+                  self.wiring.inputs(name, made.__getitem__) for _, name, whole, takes in self._plan]
         step = self.step
         for p, c in zip(self.participants, coeffs, strict=True):
             p.begin_step(step, n, c)
@@ -420,7 +428,8 @@ class ParallelIterative(Master):
         k = 0
         while True:
             for p in order:
-                p.begin_step(self.step, n, self.wiring.inputs(p.name, predicted.__getitem__))
+                p.begin_step(self.step, n, self.wiring.inputs(p.name, predicted.__getitem__) if p.takes_inputs
+                             else NO_INPUTS)
             fresh = {p.name: p.end_step() for p in order}
             k += 1
             y = np.concatenate([fresh[p.name] for p in stacked])

@@ -225,6 +225,8 @@ class Outputs:
 class Peer(Participant):
     """Another participant inside this process's copy of the algorithm: its outputs arrive."""
 
+    takes_inputs = False  # it builds its own from this process's outputs; a copy here would be read by no one
+
     def __init__(self, name: str, instance: str, inputs: tuple[Port, ...], outputs: tuple[Port, ...],
                  y0: np.ndarray, micro_step: float, arrivals: Outputs, timeout_s: float, control: Control,
                  reject: Callable[[str], None], resend: Callable[[], None] = lambda: None) -> None:

@@ -60,6 +60,9 @@ class Participant(ABC):
     # +1 or -1: the two sides of an interface report its work (``interface_work``) under opposite
     # signs here, so that a run's energy residual is the signed sum over its participants
     work_sign: float = 1.0
+    # False for a participant stepped elsewhere (cosim.dataplane.Peer): the algorithm then skips
+    # building its inputs, which no decision of the algorithm reads, and hands it an empty array
+    takes_inputs: bool = True
 
     @classmethod
     def from_scenario(cls, sc: Scenario) -> Self:
