@@ -22,7 +22,9 @@ PAPER = ROOT / "scenarios" / "paper.toml"
 # Same physics, fewer seconds. strict + max_iterations = 4: the iterative scheme needs 5 iterations
 # per step at h = 5e-3 s, so that run fails the way the paper's solver did for some h ("cannot
 # process the entire simulation"); at h <= 1e-3 s it needs at most 4 and the results are unchanged.
-SHORTENED = ["scenario.duration_s=0.9", "trajectory.start_x_mm=-15", "cosim.strict=true", "cosim.max_iterations=4"]
+# the built-in (round-off) tolerances, under which h = 5e-3 s needs more than 4 iterations: a failed run to report
+SHORTENED = ["scenario.duration_s=0.9", "trajectory.start_x_mm=-15", "cosim.strict=true", "cosim.max_iterations=4",
+             "cosim.abs_tol_position_m=1e-12", "cosim.abs_tol_velocity_m_s=1e-9", "cosim.abs_tol_force_N=1e-6"]
 HS = "1e-5,1e-4,1e-3,5e-3"
 SCHEMES = "iterative,jacobi"
 FIGURES = ("fig04_workpiece_xy", "fig06_robot_xy", "fig07_robot_acceleration_x", "fig08_error_workpiece_x",
