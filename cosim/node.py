@@ -27,6 +27,7 @@ import logging
 import os
 import queue
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -42,9 +43,11 @@ from cosim.progress import Reminder
 from cosim.scenario import Scenario, ScenarioError, validate
 from cosim.transport import Bus, MessageTooLargeError
 from cosim.usage import INIT_TIMEOUT_RANGE, OneLineParser, UserError, add_bus_flags, check_environment, seconds
-from schemas.messages import Announce, Bye, Error, Ready, Start, Stats
+from schemas.messages import RECORDER, Announce, Bye, Error, Ready, Start, Stats
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_REFUSED = 0, 1, 2, 3
+ACK_WAIT_S = 5.0  # after its bye, how long a participant waits for the bus recorders it sees to take it
+MAX_RECORDERS = 16  # bus recorders a participant waits for (their tokens need the run key: few)
 
 
 def serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus: Bus,
@@ -108,6 +111,24 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
     bus.subscribe(bus.key(name, "start"), lambda key, payload: inbox.put(("start", payload)))
     bus.subscribe(bus.key("master", "stop"), on_stop)
     bus.watch_liveliness(bus.key("master", "alive/*"), on_master)
+    # bus recorders (`cosim record`) seen, and those that took this participant's bye: it keeps its
+    # session open until they have (a closing session drops what it still has queued for a link
+    # that lags, and a recorder on a loaded machine lags by seconds)
+    recorders: set[str] = set()
+    acked: set[str] = set()
+    seen_lock = threading.Lock()  # Zenoh's thread adds, this one reads
+
+    def on_recorder(key: str, alive: bool) -> None:
+        rec = key.rsplit("/", 1)[-1]  # cosim/<run>/recorder/alive/<instance>
+        with seen_lock:
+            if not alive:
+                recorders.discard(rec)
+            elif len(recorders) < MAX_RECORDERS:
+                recorders.add(rec)
+        inbox.put(("recorder", b""))
+
+    bus.watch_liveliness(bus.key(RECORDER, "alive/*"), on_recorder)
+    bus.subscribe(bus.key(RECORDER, "ack"), lambda key, payload: inbox.put(("ack", payload)))
     bus.token(name, instance)
     announce = Announce(run=run, name=name, role=role, instance=instance, pid=os.getpid(), host=socket.gethostname(),
                         inputs=codec.ports(template.inputs), outputs=codec.ports(template.outputs),
@@ -252,14 +273,30 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
             stats["counters"] = model.counters()
             bus.publish(name, Bye(run=run, name=name, instance=instance, stats=Stats(**stats)))  # type: ignore[arg-type]
             # give the bye time to leave before the session (and the token) closes: the master
-            # closes its session once it holds every bye, so its token leaving says it arrived
+            # closes its session once it holds every bye, so its token leaving says it arrived;
+            # and every bus recorder seen the time to take it (its ack), ACK_WAIT_S at most
             left_by = time.monotonic() + 0.2
-            while (left := left_by - time.monotonic()) > 0:
-                try:
-                    if inbox.get(timeout=left)[0] == "master-lost":
-                        break
-                except queue.Empty:
+            acked_by = time.monotonic() + ACK_WAIT_S
+            master_gone = False
+            while True:
+                now = time.monotonic()
+                with seen_lock:
+                    waiting = recorders - acked
+                if now >= acked_by or (not waiting and (master_gone or now >= left_by)):
                     break
+                try:
+                    kind, payload = inbox.get(timeout=(acked_by if waiting else left_by) - now)
+                except queue.Empty:
+                    continue
+                if kind == "master-lost":
+                    master_gone = True
+                elif kind == "ack" and (ack := decoded("ack", payload)) is not None and ack.of == name \
+                        and ack.of_instance == instance and len(acked) < MAX_RECORDERS:
+                    acked.add(ack.instance)
+            if waiting:
+                log.warning("%d bus recorder(s) did not acknowledge the bye within %.0f s (%s): their recording "
+                            "may lack this participant's last messages", len(waiting), ACK_WAIT_S,
+                            ", ".join(sorted(waiting)))
             log.info("stop (%s): %s", stop.status, stop.reason)
             return EXIT_OK if stop.status == "ok" else EXIT_FAILED
         if kind in ("init", "start"):

@@ -561,7 +561,8 @@ class Bus:
                     callback(str(sample.key_expr), payload,
                              ts.get_time_as_ntp64().as_nanos() if ts is not None else None)
 
-        self._entities.append(self.session.declare_subscriber(key, on_sample))
+        # the bus's messages of other processes: a recorder's own acks are not part of the run
+        self._entities.append(self.session.declare_subscriber(key, on_sample, allowed_origin=zenoh.Locality.REMOTE))
 
     def _logical(self, token_key: str) -> str | None:
         """``cosim/<run>/<name>/alive/<instance>`` of a token key that carries the run's tag, else None."""

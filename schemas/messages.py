@@ -156,7 +156,21 @@ class Error(Message, tag="error"):
     blame: str | None = None  # the peer this participant waited for in vain, if that is the error
 
 
+RECORDER = "recorder"  # the name bus recorders take on the bus (their tokens and acks); no participant's
+
+
+class Ack(Message, tag="ack"):
+    """A bus recorder (``cosim record``) took a participant's bye, and with it everything that
+    participant sent before it on the same route: the participant may close its session (Zenoh
+    drops what a closing session still has queued for a link that lags)."""
+
+    name: str  # the recorder's, RECORDER
+    instance: str  # the recorder's
+    of: str  # the participant whose bye it took
+    of_instance: str
+
+
 TYPES: dict[str, type[Message]] = {
     "announce": Announce, "init": Init, "ready": Ready, "start": Start, "grant": Grant, "output": Output,
-    "results": Results, "stop": Stop, "bye": Bye, "error": Error,
+    "results": Results, "stop": Stop, "bye": Bye, "error": Error, "ack": Ack,
 }

@@ -16,6 +16,7 @@ import pytest
 import schemas
 from cosim import codec, records
 from schemas.messages import (
+    Ack,
     Announce,
     Bye,
     Error,
@@ -73,6 +74,7 @@ SAMPLES = [
     Bye(run="r", name="robot", instance="i", stats=Stats(steps=1, commands=2, restores=1, rejected=0, compute_s=0.1)),
     Error(run="r", name="robot", instance="i", step=None, message="boom"),
     Error(run="r", name="robot", instance="i", step=3, message="no output", blame="workpiece"),
+    Ack(run="r", name="recorder", instance="k", of="robot", of_instance="i"),
 ]
 
 

@@ -31,8 +31,9 @@ import os
 import sys
 import threading
 import time
+import uuid
 import warnings
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -177,6 +178,7 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     master leaves, or ``stop`` is set."""
     from cosim import auth, codec
     from cosim.transport import Bus
+    from schemas.messages import RECORDER, Ack
 
     key = auth.load()  # before the file exists: no key, no recording
     log = McapLog(out, run, data_crc=True)
@@ -184,6 +186,11 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     if scenario_file is not None:
         log.attach(scenario_file.name, "application/toml", scenario_file.read_bytes())
     bus = Bus(run, conf, key)
+    # a token and an ack per bye: a participant that sees this recorder keeps its session open
+    # until the recorder has its bye (cosim.node), so a recorder that lags loses no tail
+    instance = uuid.uuid4().hex[:12]
+    bus.token(RECORDER, instance)
+    acks: deque[Ack] = deque()
     finished = stop or threading.Event()
     end_at: list[float] = []
     saw_init = threading.Event()
@@ -215,6 +222,8 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
                     bye = codec.decode("bye", payload, run)
                     if len(sent) < MAX_MEMBERS:
                         sent[bye.name] = bye.stats.commands
+                        acks.append(Ack(run=run, name=RECORDER, instance=instance, of=bye.name,
+                                        of_instance=bye.instance))
         if key.endswith("/master/stop"):
             end_at.append(time.monotonic() + grace_s)
         elif key.endswith("/init") and not saw_init.is_set():
@@ -230,7 +239,7 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
 
     def on_liveliness(key: str, alive: bool) -> None:
         name = key.split("/")[2]  # cosim/<run>/<name>/alive/<instance>
-        if alive:
+        if alive or name == "recorder":  # schemas.messages.RECORDER: another recorder
             return
         if name == "master":
             if not end_at:  # no stop before it: the master died, or this recorder's link to it was lost
@@ -252,6 +261,8 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
     last = time.monotonic()
     try:
         while not finished.is_set():
+            while acks:  # from this loop, not Zenoh's callback thread
+                bus.publish(RECORDER, acks.popleft())
             if log.drain():
                 last = time.monotonic()
             if log_meta:
