@@ -239,7 +239,7 @@ def record(run: str, out: Path, conf: Any, scenario_file: Path | None = None, re
 
     def on_liveliness(key: str, alive: bool) -> None:
         name = key.split("/")[2]  # cosim/<run>/<name>/alive/<instance>
-        if alive or name == "recorder":  # schemas.messages.RECORDER: another recorder
+        if alive or name == RECORDER:  # another recorder: nothing of the run ends with it
             return
         if name == "master":
             if not end_at:  # no stop before it: the master died, or this recorder's link to it was lost
