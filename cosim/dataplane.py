@@ -32,7 +32,7 @@ from cosim.participant import Participant, Port
 from cosim.records import RESTORE, SAVE, RecordBuffer
 from cosim.scenario import Scenario
 from cosim.transport import Bus, Receiver
-from schemas.messages import Grant, Output, Start
+from schemas.messages import Grant, Output, Resend, Start
 
 FLUSH_AGE_S = 0.05  # a block of records goes to the master at least this often: it sees progress
 # Blocks of records waiting for the sending thread; when that many wait (a master far behind), the
@@ -47,6 +47,13 @@ HELLO = -1  # the step index of the data plane's start barrier
 # since), so sending it again heals the run; the receiver takes an exact repeat of the attempt it
 # took last as nothing (``Outputs.repeats``).
 RESEND_S = 0.25
+# The blocks of records a participant keeps after sending them, in bytes: the master asks for a
+# block again (``resend``) when a later one arrives first, so one lost on the way does not end
+# the run. The master checks at most a grant window (2048 steps) behind, so a few seconds of
+# blocks are enough; past this, the oldest go.
+KEEP_BYTES = 4 << 20
+RESEND_MIN_S = 0.2  # resends served at most this often (in an open run anyone may ask)
+IN_FLIGHT_S = 0.5  # a block sent less than this long ago may still be on its way
 
 
 def barrier_timeout(step_timeout_s: float) -> float:
@@ -309,9 +316,17 @@ class Stepper:
         # The record blocks go to the master from a thread of their own: a put of a block took 0.2-0.45
         # ms in the running processes (one every ~32 steps, 51 us in isolation), all of it on the
         # critical path when the stepping loop made it. Zenoh's put releases the GIL.
-        self._outbox: queue.Queue[bytes | None] = queue.Queue(maxsize=OUTBOX_BLOCKS)
+        self._outbox: queue.Queue[tuple[int, int, bytes] | None] = queue.Queue(maxsize=OUTBOX_BLOCKS)
         self._sending = threading.Thread(target=self._send_results, name="results", daemon=True)
         self._send_failed = False  # logged once
+        self.stats = stats
+        self.instance = instance
+        # (first seq, last seq, block, when sent) of the blocks sent, KEEP_BYTES at most: what a resend takes
+        self._kept: deque[tuple[int, int, bytes, float]] = deque()
+        self._served_at = -1e9  # the last resend served (RESEND_MIN_S)
+        self._kept_bytes = 0
+        self._kept_lock = threading.Lock()  # the sending thread adds, Zenoh's thread reads (resend)
+        bus.subscribe(bus.key(model.name, "resend"), self._on_resend)
         self.buffer = RecordBuffer(bus.run, model.name, instance, sum(p.size for p in model.inputs),
                                    sum(p.size for p in model.outputs), len(model.columns), max(1, start.batch))
         self.oldest = 0.0
@@ -376,22 +391,63 @@ class Stepper:
                 raise Ended()
 
     def flush(self) -> None:
-        if len(self.buffer):
-            block = codec.encode(self.buffer.take())
+        n = len(self.buffer)
+        if n:
+            seqs = self.buffer.rows["seq"]
+            item = (int(seqs[0]), int(seqs[n - 1]), codec.encode(self.buffer.take()))
             if self._sending.is_alive():
-                self._outbox.put(block)
+                self._outbox.put(item)
             else:
-                self.results(block)
+                self._send_block(item)
+
+    def _send_block(self, item: tuple[int, int, bytes]) -> None:
+        with self._kept_lock:
+            self._kept.append((*item, time.monotonic()))
+            self._kept_bytes += len(item[2])
+            while self._kept_bytes > KEEP_BYTES and len(self._kept) > 1:
+                self._kept_bytes -= len(self._kept.popleft()[2])
+        self.results(item[2])
 
     def _send_results(self) -> None:
         """The sending thread: each block in the order taken, until the ``None`` at the end."""
-        while (block := self._outbox.get()) is not None:
+        while (item := self._outbox.get()) is not None:
             try:
-                self.results(block)
+                self._send_block(item)
             except Exception as exc:  # a closed session: the master's deadline and liveliness say the rest
                 if not self._send_failed:
                     self._send_failed = True
                     self.log.error("cannot send records to the master: %s", exc)
+
+    def _on_resend(self, key: str, payload: bytes) -> None:
+        """The master's ``resend`` (Zenoh's thread): the kept blocks it names, sent again."""
+        try:
+            msg: Resend = codec.decode("resend", payload, self.bus.run)
+        except codec.DecodeError as exc:
+            self.log.warning("rejected: %s", exc)
+            return
+        now = time.monotonic()
+        if msg.instance != self.instance or now - self._served_at < RESEND_MIN_S:  # the master asks every 0.25 s
+            return
+        self._served_at = now
+        # with no later block held (``before`` 0) the master cannot tell a lost block from one on
+        # its way: only those sent a while ago go again (a copy of one that arrives is counted, not taken)
+        sent_by = now if msg.before > 0 else now - IN_FLIGHT_S
+        with self._kept_lock:
+            oldest = self._kept[0][0] if self._kept else None
+            due = [b for first, last, b, at in self._kept
+                   if last > msg.after and (msg.before <= 0 or first < msg.before) and at <= sent_by]
+        try:
+            for block in due:
+                self.results(block)
+        except Exception as exc:  # a closed session, at the very end
+            self.log.error("cannot send records to the master again: %s", exc)
+            return
+        self.stats["resent"] += len(due)
+        if due or msg.before > 0:
+            self.log.warning("the master asked again for the records after seq %d%s: sent %d block(s)%s", msg.after,
+                             f" and before {msg.before}" if msg.before > 0 else "", len(due),
+                             "" if due or oldest is None or oldest <= msg.after + 1 else
+                             f" (the oldest kept begins at seq {oldest}: KEEP_BYTES)")
 
     def _drain(self, timeout_s: float = 10.0) -> None:
         """Every block taken so far handed to Zenoh before the loop returns (the master's bye waits)."""

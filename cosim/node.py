@@ -134,7 +134,8 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
                         inputs=codec.ports(template.inputs), outputs=codec.ports(template.outputs),
                         columns=list(template.columns), capabilities=["save-restore", "polynomial-inputs",
                                                                       "direct-data-plane"])
-    stats: dict[str, Any] = {"steps": 0, "commands": 0, "restores": 0, "rejected": 0, "compute_s": 0.0}
+    stats: dict[str, Any] = {"steps": 0, "commands": 0, "restores": 0, "rejected": 0, "compute_s": 0.0,
+                             "resent": 0}
     rejected_kinds: set[str] = set()
 
     def reject(reason: str) -> None:

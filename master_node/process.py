@@ -399,7 +399,8 @@ def _main(argv: list[str] | None) -> int:
                    master_cpu_s=round(time.process_time(), 3), incomplete=incomplete,
                    master_stepping_cpu_s=None if granter is None or granter.cpu_started is None else
                    round(time.process_time() - granter.cpu_started, 3),
-                   participants={n: {"instance": p.instance, "compute_s": p.compute_s, "bye": stats.get(n)}
+                   participants={n: {"instance": p.instance, "compute_s": p.compute_s, "records_asked_again": p.asks,
+                                     "blocks_twice": p.duplicates, "bye": stats.get(n)}
                                  for n, p in proxies.items()})
     if not finish(out, summary) and code == 0:
         code = 1

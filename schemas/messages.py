@@ -134,6 +134,7 @@ class Stats(msgspec.Struct, forbid_unknown_fields=True):
     cpu_s: float = 0.0  # the whole process, every thread (Zenoh's included)
     stepping_cpu_s: float = 0.0  # of which from the start message to the stop (no imports, no handshake)
     refused: int = 0  # messages and tokens the run's key did not open (strangers', replays)
+    resent: int = 0  # blocks of records sent again because the master asked (a block lost on the way)
     # the model's Participant.counters() over the accepted steps, e.g. chip_search_misses
     counters: dict[str, int] = {}
 
@@ -170,7 +171,19 @@ class Ack(Message, tag="ack"):
     of_instance: str
 
 
+class Resend(Message, tag="resend"):
+    """The master asks a participant for its blocks of records again: the ones holding records
+    with sequence numbers after ``after`` and, if ``before`` is above 0, before ``before`` (the
+    first it holds past the gap). A block lost on the way would otherwise end the run."""
+
+    name: str  # the participant asked
+    instance: str
+    after: int
+    before: int = 0
+
+
 TYPES: dict[str, type[Message]] = {
     "announce": Announce, "init": Init, "ready": Ready, "start": Start, "grant": Grant, "output": Output,
     "results": Results, "stop": Stop, "bye": Bye, "error": Error, "ack": Ack,
+    "resend": Resend,
 }

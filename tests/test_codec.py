@@ -26,6 +26,7 @@ from schemas.messages import (
     Peer,
     Port,
     Ready,
+    Resend,
     Start,
     Stats,
     Stop,
@@ -75,6 +76,8 @@ SAMPLES = [
     Error(run="r", name="robot", instance="i", step=None, message="boom"),
     Error(run="r", name="robot", instance="i", step=3, message="no output", blame="workpiece"),
     Ack(run="r", name="recorder", instance="k", of="robot", of_instance="i"),
+    Resend(run="r", name="robot", instance="i", after=64),
+    Resend(run="r", name="robot", instance="i", after=64, before=107),
 ]
 
 

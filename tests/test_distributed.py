@@ -128,6 +128,72 @@ def test_launch_is_bit_identical_to_in_process(scheme: str, tmp_path: Path) -> N
     assert summary["participants"]["robot"]["bye"]["commands"] == int(its["iterations"].sum())
 
 
+# Loaded as the sitecustomize of every process of a launch: the participant COSIM_DROP_NAME keeps the
+# block of records that holds seq COSIM_DROP_SEQ but never puts it, as if the link had lost it.
+DROPPER = """
+import importlib.abc, importlib.util, os, sys
+
+class _Finder(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name != "cosim.dataplane":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        run = spec.loader.exec_module
+
+        def exec_module(module):
+            run(module)
+            send, seq = module.Stepper._send_block, int(os.environ["COSIM_DROP_SEQ"])
+
+            def dropping(self, item):
+                if self.buffer.name == os.environ["COSIM_DROP_NAME"] and item[0] <= seq <= item[1]:
+                    results, self.results = self.results, lambda block: None
+                    try:
+                        return send(self, item)
+                    finally:
+                        self.results = results
+                return send(self, item)
+            module.Stepper._send_block = dropping
+        spec.loader.exec_module = exec_module
+        return spec
+
+sys.meta_path.insert(0, _Finder())
+"""
+
+
+@pytest.mark.parametrize("case", ["iterative-middle", "jacobi-last"])
+def test_a_block_of_records_lost_on_the_way_is_asked_for_again(case: str, tmp_path: Path) -> None:
+    """A block of records the master never got (here dropped before the put) does not end the
+    run: the master asks for it again when the next block comes first, or when it has waited a
+    second for the last one, and the run is the in-process one, bit for bit, its recording whole."""
+    from cosim.tools import recording
+    from cosim.tools.runlog import read_series
+
+    scheme, where = case.split("-")
+    sets = (f"cosim.scheme={scheme}", "cosim.macro_step_s=2e-4")
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(DROPPER)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), str(ROOT), os.environ.get("PYTHONPATH", "")]),
+               COSIM_DROP_NAME="robot", COSIM_DROP_SEQ="300" if where == "middle" else "2250")  # jacobi: 2250 steps
+    out = tmp_path / "launch"
+    cmd = [PY, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet", *(x for kv in sets
+                                                                                      for x in ("--set", kv))]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert_identical(out, in_process(tmp_path, *sets))
+    summary = json.loads((out / "summary.json").read_text())
+    robot, wp = summary["participants"]["robot"], summary["participants"]["workpiece"]
+    assert robot["records_asked_again"] >= 1 and robot["bye"]["resent"] >= 1, robot
+    assert wp["records_asked_again"] == 0 and wp["bye"]["resent"] == 0
+    assert "the master asked again for the records after seq" in (out / "logs" / "robot.log").read_text()
+    series, _, _ = read_series(out / "run.mcap")  # the block sent again is in the recording
+    assert series.tobytes() == np.load(out / "timeseries.npy").tobytes()
+    # where it came (after later ones): a redrive takes it in its place
+    redrove = recording.redrive(out / "run.mcap", "robot")
+    assert redrove["identical"] == redrove["commands"] == int(np.load(out / "iterations.npy")["iterations"].sum())
+
+
 def test_two_runs_share_a_router_without_interfering(procs: Procs, tmp_path: Path) -> None:
     """Router, and for each of two runs a master, robot and workpiece: seven processes, explicit
     endpoints, one Zenoh network."""

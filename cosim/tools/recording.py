@@ -51,6 +51,37 @@ CHUNK_BYTES = 256 * 1024
 COMPRESSION = CompressionType.LZ4
 
 
+class InSeq:
+    """One participant's blocks of records in the order of their sequence numbers: a block the
+    master asked for again (``resend``: the first was lost on the way) is recorded where it came,
+    after later ones; it is taken here in its place, and a copy of one taken already is dropped."""
+
+    HOLD = 64  # blocks held back waiting for an earlier one (the master holds as many)
+
+    def __init__(self) -> None:
+        self.next: int | None = None  # seq of the next record due
+        self.held: dict[int, Any] = {}  # first seq -> block
+
+    def take(self, rec: Any) -> list[Any]:
+        """The blocks now due, in order (none, this one, or this one and the ones it releases)."""
+        if not len(rec):
+            return []
+        first, last = int(rec["seq"][0]), int(rec["seq"][-1])
+        if self.next is None:
+            self.next = first
+        if last < self.next:
+            return []
+        if first > self.next and len(self.held) < self.HOLD:
+            self.held[first] = rec
+            return []
+        due = [rec]
+        self.next = last + 1
+        while self.next in self.held:
+            due.append(block := self.held.pop(self.next))
+            self.next = int(block["seq"][-1]) + 1
+        return due
+
+
 def message_kind(key: str) -> str | None:
     """The message type of a key expression ``cosim/<run>/<participant>/<message>``."""
     parts = key.split("/")
@@ -858,6 +889,7 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
     diff: list[np.ndarray] = []
     last_seq = 0
     gap: int | None = None  # the first results message lost to damage
+    in_seq = InSeq()
     scan = open_scan(path)
     try:
         for _schema, channel, message in scan.messages():
@@ -902,29 +934,33 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
                 else:
                     model = factories[role](sc)
                 model.initial_outputs(None if init.u0 is None else np.asarray(init.u0, dtype=np.float64))
-            same = np.zeros(len(rec), bool)
-            worst = np.zeros(len(rec))
-            for i, r in enumerate(rec):
-                if r["flags"] & records.RESTORE:
-                    model.restore()
-                if r["flags"] & records.SAVE:
-                    model.save()
-                try:
-                    y = np.asarray(model.step(int(r["micro_index"]), int(r["n_micro"]), records.coefficients(r)),
-                                   dtype=np.float64)
-                except (RuntimeError, ValueError) as exc:
-                    raise RecordingError(f"{path}: {channel.topic} record seq {r['seq']} (step {r['step']}, iteration "
-                                         f"{r['iteration']}): the {role} model refused it ({exc})") from None
-                same[i] = y.tobytes() == r["outputs"].tobytes()  # bit for bit, NaN included
-                worst[i] = float(np.abs(y - r["outputs"]).max()) if y.size else 0.0
-            seq.append(rec["seq"].copy())
-            step.append(rec["step"].copy())
-            iteration.append(rec["iteration"].copy())
-            t.append(rec["t"].copy())
-            identical.append(same)
-            diff.append(worst)
+            for block in in_seq.take(rec):  # a block the master asked for again comes after later ones
+                same = np.zeros(len(block), bool)
+                worst = np.zeros(len(block))
+                for i, r in enumerate(block):
+                    if r["flags"] & records.RESTORE:
+                        model.restore()
+                    if r["flags"] & records.SAVE:
+                        model.save()
+                    try:
+                        y = np.asarray(model.step(int(r["micro_index"]), int(r["n_micro"]), records.coefficients(r)),
+                                       dtype=np.float64)
+                    except (RuntimeError, ValueError) as exc:
+                        raise RecordingError(f"{path}: {channel.topic} record seq {r['seq']} (step {r['step']}, iteration "
+                                             f"{r['iteration']}): the {role} model refused it ({exc})") from None
+                    same[i] = y.tobytes() == r["outputs"].tobytes()  # bit for bit, NaN included
+                    worst[i] = float(np.abs(y - r["outputs"]).max()) if y.size else 0.0
+                seq.append(block["seq"].copy())
+                step.append(block["step"].copy())
+                iteration.append(block["iteration"].copy())
+                t.append(block["t"].copy())
+                identical.append(same)
+                diff.append(worst)
         else:
             warn_damage(scan, "redrove the intact records")
+            if in_seq.held:
+                warnings.warn(f"{path}: {role} records {in_seq.next} to {min(in_seq.held) - 1} are not in the "
+                              f"recording: redrove the records before them, none after", DamagedRecording, stacklevel=2)
     finally:
         scan.close()
         if model is not None:
