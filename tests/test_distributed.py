@@ -128,8 +128,9 @@ def test_launch_is_bit_identical_to_in_process(scheme: str, tmp_path: Path) -> N
     assert summary["participants"]["robot"]["bye"]["commands"] == int(its["iterations"].sum())
 
 
-# Loaded as the sitecustomize of every process of a launch: the participant COSIM_DROP_NAME keeps the
-# block of records that holds seq COSIM_DROP_SEQ but never puts it, as if the link had lost it.
+# Loaded as the sitecustomize of every process of a launch: the participant COSIM_DROP_NAME keeps
+# the block of records that holds seq COSIM_DROP_SEQ, and its last block, but never puts them, as
+# if the link had lost them.
 DROPPER = """
 import importlib.abc, importlib.util, os, sys
 
@@ -143,10 +144,13 @@ class _Finder(importlib.abc.MetaPathFinder):
 
         def exec_module(module):
             run(module)
+            from cosim import codec, records
             send, seq = module.Stepper._send_block, int(os.environ["COSIM_DROP_SEQ"])
 
             def dropping(self, item):
-                if self.buffer.name == os.environ["COSIM_DROP_NAME"] and item[0] <= seq <= item[1]:
+                last_step = int(records.unpack(codec.decode("results", item[2]))["step"][-1])
+                if self.buffer.name == os.environ["COSIM_DROP_NAME"] and (item[0] <= seq <= item[1]
+                                                                         or last_step == self.total - 1):
                     results, self.results = self.results, lambda block: None
                     try:
                         return send(self, item)
@@ -161,35 +165,36 @@ sys.meta_path.insert(0, _Finder())
 """
 
 
-@pytest.mark.parametrize("case", ["iterative-middle", "jacobi-last"])
-def test_a_block_of_records_lost_on_the_way_is_asked_for_again(case: str, tmp_path: Path) -> None:
-    """A block of records the master never got (here dropped before the put) does not end the
-    run: the master asks for it again when the next block comes first, or when it has waited a
-    second for the last one, and the run is the in-process one, bit for bit, its recording whole."""
+def test_blocks_of_records_lost_on_the_way_are_asked_for_again(tmp_path: Path) -> None:
+    """Blocks of records the master never got (here dropped before the put: one in the middle of
+    the run, and the last) do not end the run: the master asks for them again, when the next
+    block comes first or when it has waited a second for the last one, and the run is the
+    in-process one, bit for bit, its recording whole (a redrive takes the late block in its place)."""
     from cosim.tools import recording
     from cosim.tools.runlog import read_series
 
-    scheme, where = case.split("-")
-    sets = (f"cosim.scheme={scheme}", "cosim.macro_step_s=2e-4")
+    sets = ("cosim.scheme=iterative", "cosim.macro_step_s=2e-4")
     site = tmp_path / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(DROPPER)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), str(ROOT), os.environ.get("PYTHONPATH", "")]),
-               COSIM_DROP_NAME="robot", COSIM_DROP_SEQ="300" if where == "middle" else "2250")  # jacobi: 2250 steps
+               COSIM_DROP_NAME="robot", COSIM_DROP_SEQ="300")
     out = tmp_path / "launch"
     cmd = [PY, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet", *(x for kv in sets
                                                                                       for x in ("--set", kv))]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stderr.count("did not arrive before") == 1, proc.stderr[-2000:]  # the middle one: a gap
     assert_identical(out, in_process(tmp_path, *sets))
     summary = json.loads((out / "summary.json").read_text())
     robot, wp = summary["participants"]["robot"], summary["participants"]["workpiece"]
-    assert robot["records_asked_again"] >= 1 and robot["bye"]["resent"] >= 1, robot
+    assert robot["records_asked_again"] >= 2 and robot["bye"]["resent"] == 2 and robot["blocks_twice"] == 0, robot
     assert wp["records_asked_again"] == 0 and wp["bye"]["resent"] == 0
-    assert "the master asked again for the records after seq" in (out / "logs" / "robot.log").read_text()
-    series, _, _ = read_series(out / "run.mcap")  # the block sent again is in the recording
+    asked = [line for line in (out / "logs" / "robot.log").read_text().splitlines() if "the master asked again" in line]
+    assert any(" and before " in line for line in asked), asked  # the gap, up to the first block held
+    assert any(" and before " not in line for line in asked), asked  # the last block: whatever came after
+    series, _, _ = read_series(out / "run.mcap")  # the blocks sent again are in the recording
     assert series.tobytes() == np.load(out / "timeseries.npy").tobytes()
-    # where it came (after later ones): a redrive takes it in its place
     redrove = recording.redrive(out / "run.mcap", "robot")
     assert redrove["identical"] == redrove["commands"] == int(np.load(out / "iterations.npy")["iterations"].sum())
 
