@@ -120,6 +120,51 @@ class RecordError(ValueError):
     pass
 
 
+class InSeq:
+    """One participant's blocks of records in the order of their sequence numbers. A block the
+    master asked for again (``resend``: the first was lost on the way) comes after later ones:
+    those are held (``HOLD`` at most) until it comes, a copy of one taken already is counted and
+    dropped. The master's check takes its records through one, and so does a redrive of a recording
+    (which holds such a block where it came)."""
+
+    HOLD = 64  # blocks held back waiting for an earlier one (~2.7 MB of paper records)
+
+    def __init__(self, first: int | None = None) -> None:
+        """``first``: the seq of the first record due (None: the first block's)."""
+        self.next = first  # seq of the next record due
+        self.held: dict[int, np.ndarray] = {}  # first seq -> block, past a gap
+        self.copies = 0  # blocks that came twice
+        self.gap: tuple[int, int] | None = None  # (first missing seq, first held) when HOLD ran out
+
+    def take(self, rows: np.ndarray) -> list[np.ndarray]:
+        """The blocks now due, in order: none (held, or a copy), this one, or this one and the
+        ones it releases. Past ``HOLD`` held blocks, all of them go, the gap unfilled (``gap``)."""
+        if not len(rows):
+            return []
+        first, last = int(rows["seq"][0]), int(rows["seq"][-1])
+        if self.next is None:
+            self.next = first
+        if last < self.next or first in self.held:
+            self.copies += 1
+            return []
+        if first < self.next or last < first:
+            raise RecordError(f"records {first}..{last} overlap the ones taken (up to {self.next - 1})")
+        if first > self.next and len(self.held) < self.HOLD:
+            self.held[first] = rows
+            return []
+        if first > self.next:
+            self.gap = (self.next, min(self.held))
+        self.held[first] = rows
+        due = []
+        for key in sorted(k for k in self.held if k <= first):
+            due.append(block := self.held.pop(key))
+            self.next = int(block["seq"][-1]) + 1
+        while self.next in self.held:
+            due.append(block := self.held.pop(self.next))
+            self.next = int(block["seq"][-1]) + 1
+        return due
+
+
 def unpack(msg: Results) -> np.ndarray:
     """The records of a ``results`` message (read-only view of its bytes); refuses a block whose
     size does not match its declared layout."""
@@ -139,5 +184,5 @@ def coefficients(record: Any) -> np.ndarray:
     return np.asarray(record["inputs"][:int(record["input_rows"])])
 
 
-__all__ = ["record_dtype", "RecordBuffer", "pack", "unpack", "coefficients", "RecordError", "SAVE", "RESTORE",
+__all__ = ["record_dtype", "RecordBuffer", "pack", "unpack", "coefficients", "RecordError", "InSeq", "SAVE", "RESTORE",
            "MAX_INPUT_ROWS"]

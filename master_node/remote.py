@@ -31,9 +31,6 @@ from cosim.transport import Bus
 from schemas.messages import Announce, Init, Resend
 
 DEADLINE_SLACK_S = 0.5  # records arrive in blocks every FLUSH_AGE_S at most; the master waits this much longer
-# Blocks of records that came after a gap, held until the block lost in it comes again (the master
-# asks for it, ``resend``): at most this many per participant (~2.7 MB), then the gap ends the run.
-HOLD_BLOCKS = 64
 ASK_S = 0.25  # a resend is asked again at most this often while the gap stays open
 # A participant whose records the master has waited this long for, with nothing arriving, is
 # asked for whatever it sent after the last record the master holds (its last block may be lost)
@@ -171,12 +168,11 @@ class Checked(Participant):
         self.scenario = scenario
         self.y0: np.ndarray | None = None
         self.pending: deque[tuple[Any, int]] = deque()  # (block columns, row) not yet checked
-        self.next_seq = 1  # of the next record due (a participant numbers its records from 1)
-        self.held: dict[int, tuple[int, list[tuple[Any, int]]]] = {}  # first seq -> (last seq, rows), past a gap
+        # the blocks in seq order: one after a gap waits for the lost one, asked for again (a
+        # participant numbers its records from 1)
+        self.order = records.InSeq(first=1)
         self.asks = 0  # resends asked for
-        self.duplicates = 0  # blocks that came twice (asked for again, and the first came after all)
         self._asked_at = -1e9
-        self._gap: tuple[int, int] | None = None  # (first missing seq, first held) when the gap ended the run
         self.waiting_since: float | None = None  # end_step waiting for this participant's records
         self._save = self._restore = False
         self._macro = self._iteration = 0
@@ -195,39 +191,25 @@ class Checked(Participant):
             raise records.RecordError(f"records of sizes {(msg.n_inputs, msg.n_outputs, msg.n_observe)}, the "
                                       f"announced ports say {self.sizes}")
         rows = records.unpack(msg)
-        if not len(rows):
-            return
-        first, last = int(rows["seq"][0]), int(rows["seq"][-1])
-        if last < self.next_seq:  # sent again on request, and the first one came after all
-            self.duplicates += 1
-            return
-        if first < self.next_seq or last < first:
-            raise records.RecordError(f"records {first}..{last} overlap the ones taken (up to {self.next_seq - 1})")
-        block = (rows["step"].tolist(), rows["iteration"].tolist(), rows["flags"].tolist(),
-                 rows["micro_index"].tolist(), rows["n_micro"].tolist(), rows["input_rows"].tolist(),
-                 rows["inputs"], rows["outputs"], rows["observe"], rows["work"].tolist(), rows["compute_s"].tolist())
-        entries = [(block, i) for i in range(len(rows))]
-        if first > self.next_seq:  # a block before this one was lost on the way: ask for it again
-            if first in self.held:
-                self.duplicates += 1
-                return
-            if len(self.held) < HOLD_BLOCKS:
-                if not self.held:
-                    self.inbox.log.warning("%s's records %d..%d did not arrive before %d..%d: asking for them again",
-                                           self.name, self.next_seq, first - 1, first, last)
-                self.held[first] = (last, entries)
-                self.ask()
-                return
-            # held too many: what came goes to the algorithm, whose check then ends the run
-            self._gap = (self.next_seq, min(self.held))
-            for key in sorted(self.held):
-                self.pending.extend(self.held.pop(key)[1])
-        self.pending.extend(entries)
-        self.next_seq = last + 1
-        while self.next_seq in self.held:
-            last, entries = self.held.pop(self.next_seq)
-            self.pending.extend(entries)
-            self.next_seq = last + 1
+        order = self.order
+        gap_open = bool(order.held)
+        for block in order.take(rows):
+            cols = (block["step"].tolist(), block["iteration"].tolist(), block["flags"].tolist(),
+                    block["micro_index"].tolist(), block["n_micro"].tolist(), block["input_rows"].tolist(),
+                    block["inputs"], block["outputs"], block["observe"], block["work"].tolist(),
+                    block["compute_s"].tolist())
+            self.pending.extend((cols, i) for i in range(len(block)))
+        if order.held:  # a block before the ones held was lost on the way: ask for it again
+            if not gap_open:
+                self.inbox.log.warning("%s's records %d..%d did not arrive before %d..%d: asking for them again",
+                                       self.name, order.next, int(rows["seq"][0]) - 1, int(rows["seq"][0]),
+                                       int(rows["seq"][-1]))
+            self.ask()
+
+    @property
+    def duplicates(self) -> int:
+        """Blocks that came twice (asked for again, and the first came after all)."""
+        return self.order.copies
 
     def ask(self) -> None:
         """A ``resend`` of the records after the last one taken (up to the first one held), at
@@ -237,14 +219,16 @@ class Checked(Participant):
             return
         self._asked_at = now
         self.asks += 1
+        order = self.order
+        assert order.next is not None
         self.bus.publish(self.name, Resend(run=self.bus.run, name=self.name, instance=self.instance,
-                                           after=self.next_seq - 1, before=min(self.held) if self.held else 0))
+                                           after=order.next - 1, before=min(order.held) if order.held else 0))
 
     def nudge(self) -> None:
         """After ``RESEND_S`` with no message: ask again for a gap still open, or for the records
         of a wait that has gone on ``TAIL_ASK_S`` with nothing (the last block may be the lost one)."""
-        if self.held or (self.waiting_since is not None and self.next_seq > 1
-                         and time.monotonic() - self.waiting_since > TAIL_ASK_S):
+        if self.order.held or (self.waiting_since is not None and self.order.next != 1
+                               and time.monotonic() - self.waiting_since > TAIL_ASK_S):
             self.ask()
 
     def initial_outputs(self, u0: np.ndarray | None) -> np.ndarray:
@@ -291,8 +275,9 @@ class Checked(Participant):
         block, i = self.pending.popleft()
         steps, iterations, flag_col, micro, nmic, rows, inputs, outputs, observe, work, compute = block
         if (steps[i], iterations[i], flag_col[i], micro[i], nmic[i]) != (macro, iteration, flags, step, n_micro):
-            lost = "" if self._gap is None else (f" (its records {self._gap[0]}..{self._gap[1] - 1} never arrived, "
-                                                 f"asked for again {self.asks} times)")
+            gap = self.order.gap
+            lost = "" if gap is None else (f" (its records {gap[0]}..{gap[1] - 1} never arrived, asked for again "
+                                           f"{self.asks} times)")
             raise CouplingError(f"{self.name}'s record says step {steps[i]} iteration {iterations[i]} (flags "
                                 f"{flag_col[i]}, micro steps {micro[i]}+{nmic[i]}); the master's copy of the algorithm "
                                 f"took step {macro} iteration {iteration} (flags {flags}, micro steps {step}+{n_micro})"

@@ -51,37 +51,6 @@ CHUNK_BYTES = 256 * 1024
 COMPRESSION = CompressionType.LZ4
 
 
-class InSeq:
-    """One participant's blocks of records in the order of their sequence numbers: a block the
-    master asked for again (``resend``: the first was lost on the way) is recorded where it came,
-    after later ones; it is taken here in its place, and a copy of one taken already is dropped."""
-
-    HOLD = 64  # blocks held back waiting for an earlier one (the master holds as many)
-
-    def __init__(self) -> None:
-        self.next: int | None = None  # seq of the next record due
-        self.held: dict[int, Any] = {}  # first seq -> block
-
-    def take(self, rec: Any) -> list[Any]:
-        """The blocks now due, in order (none, this one, or this one and the ones it releases)."""
-        if not len(rec):
-            return []
-        first, last = int(rec["seq"][0]), int(rec["seq"][-1])
-        if self.next is None:
-            self.next = first
-        if last < self.next:
-            return []
-        if first > self.next and len(self.held) < self.HOLD:
-            self.held[first] = rec
-            return []
-        due = [rec]
-        self.next = last + 1
-        while self.next in self.held:
-            due.append(block := self.held.pop(self.next))
-            self.next = int(block["seq"][-1]) + 1
-        return due
-
-
 def message_kind(key: str) -> str | None:
     """The message type of a key expression ``cosim/<run>/<participant>/<message>``."""
     parts = key.split("/")
@@ -889,7 +858,7 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
     diff: list[np.ndarray] = []
     last_seq = 0
     gap: int | None = None  # the first results message lost to damage
-    in_seq = InSeq()
+    in_seq = records.InSeq()
     scan = open_scan(path)
     try:
         for _schema, channel, message in scan.messages():
@@ -934,7 +903,11 @@ def redrive(path: str | Path, role: str, overrides: list[str] | None = None,
                 else:
                     model = factories[role](sc)
                 model.initial_outputs(None if init.u0 is None else np.asarray(init.u0, dtype=np.float64))
-            for block in in_seq.take(rec):  # a block the master asked for again comes after later ones
+            try:
+                due = in_seq.take(rec)  # a block the master asked for again comes after later ones
+            except records.RecordError as exc:
+                raise RecordingError(f"{path}: {channel.topic} message {message.sequence}: {exc}") from None
+            for block in due:
                 same = np.zeros(len(block), bool)
                 worst = np.zeros(len(block))
                 for i, r in enumerate(block):
