@@ -42,6 +42,22 @@ from cosim import auth, codec
 from cosim.usage import DEFAULT_ENDPOINT
 from schemas.messages import Message
 
+# Every process of a run on one Zenoh runtime of one worker thread. Zenoh's default is five
+# runtimes (app, acc, tx, net, and rx with two workers), and a link's socket is polled by the one
+# that opened it (net when it dialled, acc when it accepted) while its messages are read on rx: two
+# thread wake-ups per message received, each a context switch (on this 2-core VM, half the CPU is
+# the kernel's, README "Quick start"). Handed over to rx, the worker that polls the socket reads the
+# message itself: the iterative scheme 11 % faster per macro step, jacobi 0-6 % (docs/protocol.md
+# "Where a turn's time goes"). A ZENOH_RUNTIME of the user's own is kept; Zenoh reads it when it
+# first opens a session, so setting it here, after the import, is in time.
+ONE_RUNTIME = "(rx: (worker_threads: 1), net: (handover: rx), acc: (handover: rx), tx: (handover: rx), app: (handover: rx))"
+if not os.environ.get("ZENOH_RUNTIME", "").strip():
+    os.environ["ZENOH_RUNTIME"] = ONE_RUNTIME
+_POOL = r"(?:app|acc|tx|rx|net)"
+_PARAM = rf"(?:(?:worker_threads|max_blocking_threads)\s*:\s*[0-9]+|handover\s*:\s*{_POOL})"
+_RUNTIME = re.compile(rf"^\(\s*(?:{_POOL}\s*:\s*\(\s*(?:{_PARAM}\s*(?:,\s*{_PARAM}\s*)*,?\s*)?\)\s*"
+                      rf"(?:,\s*{_POOL}\s*:\s*\(\s*(?:{_PARAM}\s*(?:,\s*{_PARAM}\s*)*,?\s*)?\)\s*)*,?\s*)?\)$")
+
 DEFAULT_LEASE_S = 3.0  # zenoh's own default is 10 s; a link silent this long is closed
 # Our largest message is a block of records (a mono recording's results: ~0.6 MB); Zenoh's own
 # limit is 1 GiB, which lets one stranger's message take a gigabyte of a process's memory.
@@ -359,7 +375,7 @@ def open_session(conf: zenoh.Config, key: bytes | None) -> zenoh.Session:
     # gossip failed to link in 2 of 12 hand-started runs with it on, 0 of 12 without (here);
     # explicitly wired processes and clients of a keyed router link every time
     if key is None or not door():
-        return zenoh.open(conf)
+        return _open(conf)
     user, password = auth.zenoh_credentials(key)
     with tempfile.TemporaryDirectory(prefix="cosim-auth-") as private:  # mode 0700
         dictionary = os.path.join(private, "users")
@@ -368,7 +384,27 @@ def open_session(conf: zenoh.Config, key: bytes | None) -> zenoh.Session:
             f.write(f"{user}:{password}\n")
         conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password,
                                                                "dictionary_file": dictionary}))
+        return _open(conf)
+
+
+def check_runtime(value: str) -> None:
+    """Refuses (one line) a ``ZENOH_RUNTIME`` Zenoh could not parse: it would panic, backtrace and all."""
+    if value.strip() and not _RUNTIME.match(value.strip()):
+        raise ConfigError(f"ZENOH_RUNTIME = {value!r}: expected Zenoh's runtime settings, e.g. {ONE_RUNTIME!r} "
+                          f"(the default), or leave it unset")
+
+
+def _open(conf: zenoh.Config) -> zenoh.Session:
+    check_runtime(os.environ.get("ZENOH_RUNTIME", ""))
+    try:
         return zenoh.open(conf)
+    except BaseException as exc:  # Zenoh panics on a ZENOH_RUNTIME it cannot parse (pyo3's PanicException)
+        if type(exc).__name__ != "PanicException":
+            raise
+        value = os.environ.get("ZENOH_RUNTIME", "")
+        detail = str(exc).split("code: ", 1)[-1].split(", span", 1)[0]
+        raise ConfigError(f"ZENOH_RUNTIME = {value!r}: Zenoh cannot use it ({detail}); expected Zenoh's runtime "
+                          f"settings, e.g. {ONE_RUNTIME!r} (the default), or leave it unset") from None
 
 
 class Bus:

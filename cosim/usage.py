@@ -76,9 +76,9 @@ def add_bus_flags(p: argparse.ArgumentParser, *, run: str | None = "env", endpoi
 
 
 def check_environment(environ: dict[str, str] | None = None) -> None:
-    """Every ``COSIM_*`` variable the processes read, refused with one line (a
+    """Every ``COSIM_*`` variable the processes read (and ``ZENOH_RUNTIME``), refused with one line (a
     :class:`~cosim.transport.ConfigError`) if it is set to something they cannot use."""
-    from cosim.transport import ConfigError, check_endpoint, check_run_id, env_settings, split_endpoints
+    from cosim.transport import ConfigError, check_endpoint, check_run_id, check_runtime, env_settings, split_endpoints
 
     env = os.environ if environ is None else environ
 
@@ -95,6 +95,7 @@ def check_environment(environ: dict[str, str] | None = None) -> None:
     for name in ("COSIM_LOWLATENCY", "COSIM_INSECURE", "COSIM_ZENOH_AUTH", "COSIM_SEAL"):
         if get(name).lower() not in _FLAGS:
             raise ConfigError(f"{name} = {get(name)!r}: expected 1 or 0 (true/false, yes/no)")
+    check_runtime(env.get("ZENOH_RUNTIME", ""))
     spin = get("COSIM_SPIN_S")
     if spin:
         try:

@@ -167,7 +167,8 @@ class Checked(Participant):
         self.init_timeout = init_timeout_s
         self.scenario = scenario
         self.y0: np.ndarray | None = None
-        self.pending: deque[tuple[Any, int]] = deque()  # (block columns, row) not yet checked
+        # (step key, input rows, inputs as bytes, outputs, observed, work, compute, inputs) not yet checked
+        self.pending: deque[tuple[Any, ...]] = deque()
         # the blocks in seq order: one after a gap waits for the lost one, asked for again (a
         # participant numbers its records from 1)
         self.order = records.InSeq(first=1)
@@ -194,11 +195,14 @@ class Checked(Participant):
         order = self.order
         gap_open = bool(order.held)
         for block in order.take(rows):
-            cols = (block["step"].tolist(), block["iteration"].tolist(), block["flags"].tolist(),
-                    block["micro_index"].tolist(), block["n_micro"].tolist(), block["input_rows"].tolist(),
-                    block["inputs"], block["outputs"], block["observe"], block["work"].tolist(),
-                    block["compute_s"].tolist())
-            self.pending.extend((cols, i) for i in range(len(block)))
+            # one tuple per record, made per block in bulk: end_step, once per record, only unpacks
+            ins, n_rows = block["inputs"], block["input_rows"].tolist()
+            self.pending.extend(zip(
+                zip(block["step"].tolist(), block["iteration"].tolist(), block["flags"].tolist(),
+                    block["micro_index"].tolist(), block["n_micro"].tolist(), strict=True),
+                n_rows, [ins[i, :r].tobytes() for i, r in enumerate(n_rows)], list(block["outputs"].copy()),
+                list(block["observe"]), block["work"].tolist(), block["compute_s"].tolist(),
+                [ins[i, :r] for i, r in enumerate(n_rows)], strict=True))
         if order.held:  # a block before the ones held was lost on the way: ask for it again
             if not gap_open:
                 self.inbox.log.warning("%s's records %d..%d did not arrive before %d..%d: asking for them again",
@@ -272,26 +276,23 @@ class Checked(Participant):
                 self.inbox.wait(self, "results", self.waiting_since + wait, what)
             finally:
                 self.waiting_since = None
-        block, i = self.pending.popleft()
-        steps, iterations, flag_col, micro, nmic, rows, inputs, outputs, observe, work, compute = block
-        if (steps[i], iterations[i], flag_col[i], micro[i], nmic[i]) != (macro, iteration, flags, step, n_micro):
+        key, n_rows, used, outputs, observe, work, compute, rows = self.pending.popleft()
+        if key != (macro, iteration, flags, step, n_micro):
             gap = self.order.gap
             lost = "" if gap is None else (f" (its records {gap[0]}..{gap[1] - 1} never arrived, asked for again "
                                            f"{self.asks} times)")
-            raise CouplingError(f"{self.name}'s record says step {steps[i]} iteration {iterations[i]} (flags "
-                                f"{flag_col[i]}, micro steps {micro[i]}+{nmic[i]}); the master's copy of the algorithm "
-                                f"took step {macro} iteration {iteration} (flags {flags}, micro steps {step}+{n_micro})"
-                                + lost)
-        used = inputs[i][:rows[i]]
-        if used.shape != coeffs.shape or used.tobytes() != coeffs.tobytes():
-            diff = float(np.max(np.abs(used - coeffs))) if used.shape == coeffs.shape else float("nan")
+            raise CouplingError(f"{self.name}'s record says step {key[0]} iteration {key[1]} (flags {key[2]}, micro "
+                                f"steps {key[3]}+{key[4]}); the master's copy of the algorithm took step {macro} "
+                                f"iteration {iteration} (flags {flags}, micro steps {step}+{n_micro})" + lost)
+        if coeffs.shape[0] != n_rows or coeffs.tobytes() != used:
+            diff = float(np.max(np.abs(rows - coeffs))) if rows.shape == coeffs.shape else float("nan")
             raise CouplingError(f"{self.name} stepped step {macro} iteration {iteration} with inputs that differ from "
                                 f"the ones the master computed from the recorded outputs (max |difference| "
                                 f"{diff:.3g}): the data plane delivered something else")
-        self._observe = observe[i]
-        self._work = work[i]
-        self.compute_s += compute[i]
-        return np.array(outputs[i])
+        self._observe = observe
+        self._work = work
+        self.compute_s += compute
+        return outputs  # type: ignore[no-any-return]
 
     def observe(self, out: np.ndarray) -> None:
         out[:] = self._observe

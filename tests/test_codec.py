@@ -3,7 +3,11 @@ codec puts on the wire (checked with an independent JSON Schema validator)."""
 
 from __future__ import annotations
 
+import ast
 import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -233,3 +237,48 @@ def test_a_low_latency_session_refuses_in_one_line_what_its_transport_would_lose
     finally:
         b.close()
         a.close()
+
+
+THREADS = """
+import os, sys, time
+sys.path.insert(0, {root!r})
+from tests.test_codec import _linked_pair
+a, b = _linked_pair("rt")
+try:
+    got = b.receiver(b.key("w", "output"), capacity=8)
+    time.sleep(0.3)
+    send = a.sender("w", "output")
+    payload = None
+    for _ in range(50):
+        send(b"x")
+        payload = got.wait(time.monotonic() + 0.1)
+        if payload is not None:
+            break
+    assert payload == b"x", payload
+    print(sorted(open(f"/proc/self/task/{{t}}/comm").read().strip() for t in os.listdir("/proc/self/task")))
+finally:
+    b.close()
+    a.close()
+"""
+
+
+@pytest.mark.parametrize("runtime", [None, "()"])
+def test_every_session_of_a_process_runs_on_one_zenoh_runtime_unless_told_otherwise(runtime: str | None) -> None:
+    """By default Zenoh polls a link's socket on one runtime (net or acc) and reads its messages on
+    another (rx, two workers): two thread wake-ups per message. Every process of ours hands the
+    runtimes over to one rx worker (cosim.transport.ONE_RUNTIME), in a real process with two linked
+    sessions and a message between them (its threads are all rx's: the worker, and those tokio
+    starts to stand in for it while a call blocks); a ZENOH_RUNTIME of the user's own ("()": Zenoh's
+    defaults) is kept."""
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if runtime is not None:
+        env["ZENOH_RUNTIME"] = runtime
+    proc = subprocess.run([sys.executable, "-c", THREADS.format(root=str(ROOT))], env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    names = ast.literal_eval(proc.stdout.strip().splitlines()[-1])
+    pools = {n.split("-")[0] for n in names if n.split("-")[0] in ("rx", "net", "acc", "tx", "app")}
+    if runtime is None:
+        assert pools == {"rx"}, names
+    else:
+        assert {"net", "acc"} <= pools, names

@@ -98,6 +98,8 @@ CASES: dict[str, Case] = {
                                       ("COSIM_SEAL = 0 with the endpoint 'tcp/10.9.8.7:7447'", "TLS (tls/) or loopback"),
                                       {"COSIM_SEAL": "0", "COSIM_ZENOH_AUTH": "1"}),
     "launch-spin-fast": Case(launch(), ("COSIM_SPIN_S = 'fast'",), {"COSIM_SPIN_S": "fast"}),
+    "launch-zenoh-runtime-garbled": Case(launch(), ("ZENOH_RUNTIME = '(rx: many)'", "runtime settings"),
+                                         {"ZENOH_RUNTIME": "(rx: many)"}),
     "launch-tls-ca-missing": Case(launch(), ("COSIM_TLS_CA", "no such file"), {"COSIM_TLS_CA": "/nonexistent.pem"}),
     "master-lease-soon": Case(["master", SHORT, "--out", "OUT", "--listen", "LISTEN"], ("COSIM_LEASE_S = 'soon'",),
                               {"COSIM_LEASE_S": "soon"}),
