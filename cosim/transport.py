@@ -47,8 +47,8 @@ from schemas.messages import Message
 # that opened it (net when it dialled, acc when it accepted) while its messages are read on rx: two
 # thread wake-ups per message received, each a context switch (on this 2-core VM, half the CPU is
 # the kernel's, README "Quick start"). Handed over to rx, the worker that polls the socket reads the
-# message itself: the iterative scheme 11 % faster per macro step, jacobi 0-6 % (docs/protocol.md
-# "Where a turn's time goes"). A ZENOH_RUNTIME of the user's own is kept; Zenoh reads it when it
+# message itself: with Zenoh's default, a macro step took 9 % (iterative) and 12 % (jacobi) longer
+# (docs/protocol.md "One Zenoh runtime per process"). A ZENOH_RUNTIME of the user's own is kept; Zenoh reads it when it
 # first opens a session, so setting it here, after the import, is in time.
 ONE_RUNTIME = "(rx: (worker_threads: 1), net: (handover: rx), acc: (handover: rx), tx: (handover: rx), app: (handover: rx))"
 if not os.environ.get("ZENOH_RUNTIME", "").strip():
