@@ -71,11 +71,9 @@ THIS = Path(__file__).resolve()
 def _zenoh_config(listen: str, connect: Sequence[str]) -> Any:
     import zenoh
 
-    from cosim.transport import ONE_RUNTIME
+    from cosim.transport import one_runtime
 
-    # the runtime every process of ours runs Zenoh on (read at the first open): like for like
-    if not os.environ.get("ZENOH_RUNTIME", "").strip():
-        os.environ["ZENOH_RUNTIME"] = ONE_RUNTIME
+    one_runtime()  # the runtime our master and participants run Zenoh on (read at the first open): like for like
 
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')

@@ -309,7 +309,7 @@ def main(argv: list[str] | None, role: str, template: type[Participant],
     """Command line of a participant process (``python -m robot_node`` and the like)."""
     import sys
 
-    from cosim.transport import DEFAULT_ENDPOINT, TransportError, endpoints, process_config
+    from cosim.transport import DEFAULT_ENDPOINT, TransportError, endpoints, one_runtime, process_config
 
     try:
         args = _arguments(argv, role)
@@ -318,6 +318,7 @@ def main(argv: list[str] | None, role: str, template: type[Participant],
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name}: %(message)s", stream=sys.stderr)
+    one_runtime()
     try:
         bus = Bus(args.run, process_config(args.mode, args.listen, args.connect), auth.load())
     except (ValueError, TransportError) as exc:

@@ -42,17 +42,26 @@ from cosim import auth, codec
 from cosim.usage import DEFAULT_ENDPOINT
 from schemas.messages import Message
 
-# Every process of a run on one Zenoh runtime of one worker thread. Zenoh's default is five
-# runtimes (app, acc, tx, net, and rx with two workers), and a link's socket is polled by the one
-# that opened it (net when it dialled, acc when it accepted) while its messages are read on rx: two
-# thread wake-ups per message received, each a context switch (on this 2-core VM, half the CPU is
-# the kernel's, README "Quick start"). Handed over to rx, the worker that polls the socket reads the
-# message itself: with Zenoh's default, a macro step took 9 % (iterative) and 12 % (jacobi) longer
-# (docs/protocol.md "One Zenoh runtime per process"). A ZENOH_RUNTIME of the user's own is kept; Zenoh reads it when it
-# first opens a session, so setting it here, after the import, is in time.
+# The master and the participants run Zenoh on one runtime of one worker thread. Zenoh's default
+# is five runtimes (app, acc, tx, net, and rx with two workers), and a link's socket is polled by
+# the one that opened it (net when it dialled, acc when it accepted) while its messages are read on
+# rx: two thread wake-ups per message received, each a context switch (on this 2-core VM, half the
+# CPU is the kernel's, README "Quick start"). Handed over to rx, the worker that polls the socket
+# reads the message itself: with Zenoh's default, a macro step took 9 % (iterative) and 12 %
+# (jacobi) longer (docs/protocol.md "One Zenoh runtime per process"). Not in a router: one
+# forwarding every message of a run on one worker stopped forwarding mid-run, in 2 of 4 compose
+# runs (deploy/e2e.sh); routers, recorders and viewers keep Zenoh's default. A ZENOH_RUNTIME of
+# the user's own is kept.
 ONE_RUNTIME = "(rx: (worker_threads: 1), net: (handover: rx), acc: (handover: rx), tx: (handover: rx), app: (handover: rx))"
-if not os.environ.get("ZENOH_RUNTIME", "").strip():
-    os.environ["ZENOH_RUNTIME"] = ONE_RUNTIME
+
+
+def one_runtime() -> None:
+    """This process's Zenoh on :data:`ONE_RUNTIME`, unless ``ZENOH_RUNTIME`` says otherwise (before
+    its first session: Zenoh reads the variable then)."""
+    if not os.environ.get("ZENOH_RUNTIME", "").strip():
+        os.environ["ZENOH_RUNTIME"] = ONE_RUNTIME
+
+
 _POOL = r"(?:app|acc|tx|rx|net)"
 _PARAM = rf"(?:(?:worker_threads|max_blocking_threads)\s*:\s*[0-9]+|handover\s*:\s*{_POOL})"
 _RUNTIME = re.compile(rf"^\(\s*(?:{_POOL}\s*:\s*\(\s*(?:{_PARAM}\s*(?:,\s*{_PARAM}\s*)*,?\s*)?\)\s*"

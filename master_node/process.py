@@ -41,7 +41,15 @@ from cosim.participant import Port
 from cosim.progress import Progress, Reminder
 from cosim.rundir import OutputError, begin, check_writable, check_writable_file, finish, prepare_out, storage_reason
 from cosim.scenario import Scenario, ScenarioError, load
-from cosim.transport import DEFAULT_ENDPOINT, Bus, MessageTooLargeError, TransportError, endpoints, process_config
+from cosim.transport import (
+    DEFAULT_ENDPOINT,
+    Bus,
+    MessageTooLargeError,
+    TransportError,
+    endpoints,
+    one_runtime,
+    process_config,
+)
 from cosim.usage import (
     INIT_TIMEOUT_RANGE,
     STEP_TIMEOUT_RANGE,
@@ -264,6 +272,7 @@ def _main(argv: list[str] | None) -> int:
     except OutputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    one_runtime()
     try:
         bus = Bus(args.run, process_config(args.mode, args.listen, args.connect, hub=True), key)
     except (ValueError, TransportError) as exc:

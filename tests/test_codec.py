@@ -3,7 +3,7 @@ codec puts on the wire (checked with an independent JSON Schema validator)."""
 
 from __future__ import annotations
 
-import ast
+import contextlib
 import json
 import os
 import subprocess
@@ -239,46 +239,55 @@ def test_a_low_latency_session_refuses_in_one_line_what_its_transport_would_lose
         a.close()
 
 
-THREADS = """
-import os, sys, time
-sys.path.insert(0, {root!r})
-from tests.test_codec import _linked_pair
-a, b = _linked_pair("rt")
-try:
-    got = b.receiver(b.key("w", "output"), capacity=8)
-    time.sleep(0.3)
-    send = a.sender("w", "output")
-    payload = None
-    for _ in range(50):
-        send(b"x")
-        payload = got.wait(time.monotonic() + 0.1)
-        if payload is not None:
-            break
-    assert payload == b"x", payload
-    print(sorted(open(f"/proc/self/task/{{t}}/comm").read().strip() for t in os.listdir("/proc/self/task")))
-finally:
-    b.close()
-    a.close()
-"""
+
+def _zenoh_pools(argv: list[str], env: dict[str, str]) -> set[str]:
+    """The Zenoh runtimes (thread name prefixes) of a real process of ours once its session is open."""
+    from cosim.transport import free_port
+
+    def pools(pid: int) -> set[str]:
+        found = set()
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with contextlib.suppress(OSError):
+                found.add(Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip().split("-")[0])
+        return found & {"rx", "net", "acc", "tx", "app"}
+
+    proc = subprocess.Popen([sys.executable, *argv, "--listen", f"tcp/127.0.0.1:{free_port()}"], env=env, cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and proc.poll() is None and not pools(proc.pid):
+            time.sleep(0.1)
+        time.sleep(1.0)  # the session open: every runtime it starts is there by now
+        assert proc.poll() is None, f"{argv} exited with {proc.returncode}"
+        return pools(proc.pid)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
 
 
-@pytest.mark.parametrize("runtime", [None, "()"])
-def test_every_session_of_a_process_runs_on_one_zenoh_runtime_unless_told_otherwise(runtime: str | None) -> None:
+@pytest.mark.parametrize(("argv", "runtime", "expected"), [
+    (["-m", "robot_node", "--run", "rt"], None, {"rx"}),
+    (["-m", "master_node", "scenarios/short.toml", "--out", "OUT", "--run", "rt"], None, {"rx"}),
+    (["-m", "robot_node", "--run", "rt"], "()", {"acc"}),
+    (["-m", "cosim.cli", "router"], None, {"acc"}),
+])
+def test_the_master_and_participants_run_zenoh_on_one_runtime(argv: list[str], runtime: str | None,
+                                                              expected: set[str], tmp_path: Path) -> None:
     """By default Zenoh polls a link's socket on one runtime (net or acc) and reads its messages on
-    another (rx, two workers): two thread wake-ups per message. Every process of ours hands the
-    runtimes over to one rx worker (cosim.transport.ONE_RUNTIME), in a real process with two linked
-    sessions and a message between them (its threads are all rx's: the worker, and those tokio
-    starts to stand in for it while a call blocks); a ZENOH_RUNTIME of the user's own ("()": Zenoh's
-    defaults) is kept."""
+    another (rx, two workers): two thread wake-ups per message. The master and the participants
+    hand every runtime over to one rx worker (cosim.transport.ONE_RUNTIME): real processes, their
+    threads read from /proc once their session is open. A ZENOH_RUNTIME of the user's own ("()":
+    Zenoh's defaults) is kept, and a router keeps Zenoh's default (one on a single worker stopped
+    forwarding mid-run in compose)."""
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     if runtime is not None:
         env["ZENOH_RUNTIME"] = runtime
-    proc = subprocess.run([sys.executable, "-c", THREADS.format(root=str(ROOT))], env=env, capture_output=True,
-                          text=True, timeout=60)
-    assert proc.returncode == 0, proc.stderr
-    names = ast.literal_eval(proc.stdout.strip().splitlines()[-1])
-    pools = {n.split("-")[0] for n in names if n.split("-")[0] in ("rx", "net", "acc", "tx", "app")}
-    if runtime is None:
-        assert pools == {"rx"}, names
+    pools = _zenoh_pools([str(tmp_path / "run") if a == "OUT" else a for a in argv], env)
+    if expected == {"rx"}:
+        assert pools == {"rx"}, pools
     else:
-        assert {"net", "acc"} <= pools, names
+        assert expected <= pools, pools
