@@ -6,8 +6,10 @@ over all of these, the key expression and the payload: keyed BLAKE2b with a 128-
 a MAC by construction, and 1 us a message here against 5.5 us for HMAC-SHA256 in Python). A receiver opens
 the seal before anything else sees the message (the algorithm, the recorder's tap, a queue), and
 refuses a message without one, with a bad MAC, older or newer than ``WINDOW_S``, or whose sequence
-number is not above the last one seen from that sender on that key (a replay). Liveliness tokens
-carry no payload, so their key carries the MAC instead (``.../alive/<instance>/<tag>``).
+number is not above the last one seen from that sender on that key (a replay). The data plane's
+outputs and the master's grants carry a shorter seal, the MAC alone, as the payload's last 17
+bytes (version 2, below). Liveliness tokens carry no payload, so their key carries the MAC instead
+(``.../alive/<instance>/<tag>``).
 
 The same secret also derives the Zenoh user/password of the run's sessions (``zenoh_credentials``):
 a process without the key cannot open a link to one of the run's processes at all, so it can
@@ -45,7 +47,9 @@ SEAL_BYTES = _HEADER.size + MAC_BYTES
 # iteration in the payload, checked by cosim.dataplane.Outputs, which refuses any that is not
 # after the last one it took from that sender), so their seal is the MAC alone: version 2, its own
 # MAC domain (a version-1 seal can never pass for one). It saves the header and the sequence
-# bookkeeping on every hop of the critical path (bench/bench_seal.py). The master's grants take it
+# bookkeeping on every hop of the critical path (bench/bench_seal.py). It travels as the payload's
+# last BARE_SEAL_BYTES, not in Zenoh's attachment: an attachment cost ~4 us a hop here (its own
+# buffer through zenoh-python each way), about as much as the MAC itself (bench/bench_seal.py). The master's grants take it
 # too: a grant only ever raises what a participant may step to (it takes the highest it saw), so
 # a copy of one, in any order, changes nothing; without a sequence a grant sent again after one
 # was lost is taken at once (a version-1 sequence would hold it back until the lost one came).
@@ -120,10 +124,10 @@ def load(environ: dict[str, str] | None = None) -> bytes | None:
 
 
 def _mac(key: bytes, purpose: bytes, data: bytes = b"", algorithm: Any = hashlib.blake2b) -> Any:
-    """Keyed BLAKE2 (RFC 7693), one domain per purpose (``person``): a tag for one use is no tag
-    for another. BLAKE2b for everything but the data plane's outputs, which take BLAKE2s (32-bit
-    words, the same 128-bit tag): in place, its seal and open took 1.1-1.3 and 2.4-3.3 us against
-    1.7-2.0 and 4.7-6.3 us for the general seal (bench/bench_seal.py)."""
+    """Keyed BLAKE2b (RFC 7693) with a 128-bit tag, one domain per purpose (``person``): a tag for
+    one use is no tag for another. BLAKE2b rather than BLAKE2s (32-bit words) for the data plane's
+    outputs too: 0.80 against 0.96-1.16 us for a copy, update and digest of an output's 242 bytes
+    (timeit, 2026-12-17)."""
     return algorithm(data, key=key, digest_size=MAC_BYTES, person=purpose)
 
 
@@ -147,14 +151,14 @@ class _Keyed:
         self._limit = limit
         self._purpose = purpose
         self._algorithm = algorithm
-        self._bases: dict[str, Any] = {}
+        self.bases: dict[str, Any] = {}
 
     def base(self, key_expr: str) -> Any:
-        base = self._bases.get(key_expr)
+        base = self.bases.get(key_expr)
         if base is None:
             base = _mac(self._key, self._purpose, key_expr.encode() + b"\0", self._algorithm)
-            if len(self._bases) < self._limit:
-                self._bases[key_expr] = base
+            if len(self.bases) < self._limit:
+                self.bases[key_expr] = base
         return base
 
     def mac(self, key_expr: str, header: bytes, payload: bytes) -> bytes:
@@ -169,7 +173,7 @@ class Sealer:
 
     def __init__(self, key: bytes) -> None:
         self._macs = _Keyed(key, MAX_SENDERS)
-        self._bare = _Keyed(key, MAX_SENDERS, b"cosim-v2", hashlib.blake2s)
+        self._bare = _Keyed(key, MAX_SENDERS, b"cosim-v2")
         self.sender_id = secrets.token_bytes(8)
         self._seqs: dict[str, itertools.count[int]] = {}
 
@@ -180,13 +184,14 @@ class Sealer:
 
     def bare_sealer(self, key_expr: str) -> Callable[[bytes], bytes]:
         """The MAC-only seal (version 2) for one key whose payloads carry their own order and
-        origin (the data plane's outputs): whoever takes them must refuse one not after the last."""
+        origin (the data plane's outputs): ``seal(payload)`` is the message to put, the payload
+        with its seal at the end. Whoever takes them must refuse one not after the last."""
         copy, prefix = self._bare.base(key_expr).copy, _BARE_PREFIX
 
         def seal(payload: bytes) -> bytes:
             h = copy()
             h.update(payload)
-            return prefix + h.digest()  # type: ignore[no-any-return]
+            return payload + prefix + h.digest()  # type: ignore[no-any-return]
         return seal
 
 
@@ -209,22 +214,23 @@ class Opener:
 
     def __init__(self, key: bytes, own: Sealer) -> None:
         self._macs = _Keyed(key, 256)  # the keys this process hears on are few; strangers' are not cached
-        self._bare = _Keyed(key, 256, b"cosim-v2", hashlib.blake2s)
+        self._bare = _Keyed(key, 256, b"cosim-v2")
         self._verify = self.bare_opener()
         self._own = own.sender_id  # this process never receives its own messages but from a replay
         self._slots: dict[tuple[bytes, str], _Slot] = {}
         self._lock = threading.Lock()  # Zenoh delivers each link's messages on a thread of its own
 
     def open(self, key_expr: str, payload: bytes, seal: bytes | None) -> tuple[str | None, list[bytes]]:
-        """(None, the payloads now due, in order) if the message is the run's own, else (why it is refused, [])."""
+        """(None, the payloads now due, in order) if the message is the run's own, else (why it is
+        refused, []). ``seal``: the attachment (version 1); None for a version-2 message, whose
+        seal is the tail of ``payload`` (only the outputs' and grants' keys take one)."""
         if seal is None:
-            return "no seal (sent without the run key)", []
-        if len(seal) == BARE_SEAL_BYTES and seal[0] == _BARE:  # only the outputs' and grants' keys take one
             if not key_expr.endswith(ORDERED_SUFFIXES):
-                return "an output's seal (version 2) on a key that takes none", []
-            if self._verify(key_expr, payload, seal):  # their order is the taker's to check (cosim record)
-                return None, [payload]
-            return "bad MAC (not sealed with the run key, or altered)", []
+                return "no seal (sent without the run key)", []
+            opened = self._verify(key_expr, payload)  # their order is the taker's to check (cosim record)
+            if opened is not None:
+                return None, [opened]
+            return unsealed_why(payload), []
         if len(seal) != SEAL_BYTES:
             return "malformed seal", []
         header, mac = seal[:_HEADER.size], seal[_HEADER.size:]
@@ -260,18 +266,29 @@ class Opener:
                 slot.next += 1
             return None, due
 
-    def bare_opener(self) -> Callable[[str, bytes, bytes], bool]:
-        """Whether a version-2 seal is the run's over (key expression, payload): for the keys whose
-        payloads carry their own origin and order, which the taker checks (cosim.dataplane.Outputs).
-        Those keys take no other seal on the data plane's receiver (cosim.transport), and no key
-        but theirs (``ORDERED_SUFFIXES``) takes this one anywhere (:meth:`open`)."""
-        base, prefix, equal = self._bare.base, _BARE_PREFIX, hmac.compare_digest
+    def bare_opener(self) -> Callable[[str, bytes], bytes | None]:
+        """``verify(key_expr, message)``: the payload of a version-2 message (the seal at its end
+        taken off) if the seal is the run's over (key expression, payload), else None. For the keys
+        whose payloads carry their own origin and order, which the taker checks
+        (cosim.dataplane.Outputs). Those keys take no other seal on the data plane's receiver
+        (cosim.transport), and no key but theirs (``ORDERED_SUFFIXES``) takes this one anywhere
+        (:meth:`open`)."""
+        keyed, equal, cut, mac_at = self._bare, hmac.compare_digest, -BARE_SEAL_BYTES, -MAC_BYTES
+        bases = keyed.bases
 
-        def verify(key_expr: str, payload: bytes, seal: bytes) -> bool:
-            h = base(key_expr).copy()
+        def verify(key_expr: str, message: bytes) -> bytes | None:
+            payload = message[:cut]
+            h = (bases.get(key_expr) or keyed.base(key_expr)).copy()
             h.update(payload)
-            return equal(seal, prefix + h.digest())
+            return payload if equal(message[mac_at:], h.digest()) and message[cut:mac_at] == _BARE_PREFIX else None
         return verify
+
+
+def unsealed_why(message: bytes) -> str:
+    """Why a version-2 message that does not open is refused: no seal at all, or a wrong one."""
+    if len(message) < BARE_SEAL_BYTES or message[-BARE_SEAL_BYTES] != _BARE:
+        return "no seal (sent without the run key)"
+    return "bad MAC (not sealed with the run key, or altered)"
 
 
 def fingerprint(key: bytes) -> str:

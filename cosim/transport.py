@@ -474,10 +474,11 @@ class Bus:
             return [payload.to_bytes()]
         att = sample.attachment
         key = str(sample.key_expr)
-        if att is None:  # refused before its payload is copied: a flood costs no memory
+        ordered = key.endswith(auth.ORDERED_SUFFIXES)  # their seal is the payload's tail
+        if att is None and not ordered:  # refused before its payload is copied: a flood costs no memory
             self.refuse(key, "no seal (sent without the run key)")
             return []
-        why, due = self._opener.open(key, payload.to_bytes(), att.to_bytes())
+        why, due = self._opener.open(key, payload.to_bytes(), None if att is None else att.to_bytes())
         if why is not None:
             self.refuse(key, why)
         return due
@@ -528,12 +529,12 @@ class Bus:
                     raise too_large(key, len(payload))
                 put(payload)
         elif ordered:
-            seal = self._sealer.bare_sealer(key)
+            seal = self._sealer.bare_sealer(key)  # its 17 bytes fit in the limit's headroom
 
             def send(payload: bytes) -> None:
                 if len(payload) > limit:
                     raise too_large(key, len(payload))
-                put(payload, attachment=seal(payload))
+                put(seal(payload))
         else:
             general = self._sealer.seal
 
@@ -562,21 +563,21 @@ class Bus:
         return Receiver(sub, self._accept_ordered() if ordered and self._opener is not None else self._accept)
 
     def _accept_ordered(self) -> Callable[[Any], tuple[bytes, ...]]:
-        """:meth:`_accept` for ordered payloads: the version-2 seal only, in as few steps as it
-        takes (it runs once per hop on the critical path: bench/bench_seal.py)."""
+        """:meth:`_accept` for ordered payloads: the version-2 seal at the payload's end only, in as
+        few steps as it takes (it runs once per hop on the critical path: bench/bench_seal.py)."""
         assert self._opener is not None
-        verify, refuse = self._opener.bare_opener(), self.refuse
+        verify, refuse, why = self._opener.bare_opener(), self.refuse, auth.unsealed_why
 
         def accept(sample: Any) -> tuple[bytes, ...]:
-            payload, att = sample.payload, sample.attachment
-            if att is None or len(payload) > MAX_MESSAGE_BYTES:  # refused before a copy: a flood costs no memory
-                refuse(str(sample.key_expr), "no seal (sent without the run key)" if att is None
-                       else f"{len(payload)} bytes, more than {MAX_MESSAGE_BYTES}")
+            payload = sample.payload
+            if len(payload) > MAX_MESSAGE_BYTES:  # refused before a copy: a flood costs no memory
+                refuse(str(sample.key_expr), f"{len(payload)} bytes, more than {MAX_MESSAGE_BYTES}")
                 return ()
-            data, key = payload.to_bytes(), str(sample.key_expr)
-            if verify(key, data, att.to_bytes()):
-                return (data,)
-            refuse(key, "bad MAC (not sealed with the run key, or altered)")
+            message, key = payload.to_bytes(), str(sample.key_expr)
+            opened = verify(key, message)
+            if opened is not None:
+                return (opened,)
+            refuse(key, why(message))
             return ()
         return accept
 

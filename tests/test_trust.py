@@ -239,27 +239,31 @@ def test_an_output_seal_opens_only_its_own_key_and_payload_and_no_other_seal_pas
     sealer, opener = auth.Sealer(key), auth.Opener(key, auth.Sealer(key))
     verify = opener.bare_opener()
     ke, payload = "cosim/r/robot/output", b'{"step":3}'
-    bare = sealer.bare_sealer(ke)(payload)
-    assert len(bare) == auth.BARE_SEAL_BYTES and verify(ke, payload, bare)
-    assert not verify("cosim/r/workpiece/output", payload, bare)  # another key
-    assert not verify(ke, payload + b" ", bare)  # altered
-    assert not verify(ke, payload, auth.Sealer(auth.new_key()).bare_sealer(ke)(payload))  # another run's key
-    assert not verify(ke, payload, bare[:-1]) and not verify(ke, payload, b"")  # cut
+    sealed = sealer.bare_sealer(ke)(payload)
+    # the seal travels as the payload's tail: the payload itself is the first bytes, unchanged
+    assert len(sealed) == len(payload) + auth.BARE_SEAL_BYTES and sealed.startswith(payload)
+    assert verify(ke, sealed) == payload
+    assert verify("cosim/r/workpiece/output", sealed) is None  # another key
+    assert verify(ke, payload + b" " + sealed[len(payload):]) is None  # altered
+    assert verify(ke, auth.Sealer(auth.new_key()).bare_sealer(ke)(payload)) is None  # another run's key
+    assert verify(ke, sealed[:-1]) is None and verify(ke, b"") is None and verify(ke, payload) is None  # cut, none
     # a version-1 seal's MAC re-dressed as a version-2 one over header + payload: another domain, refused
     general = sealer.seal(ke, payload)
     header, mac = general[:-auth.MAC_BYTES], general[-auth.MAC_BYTES:]
-    assert not verify(ke, header + payload, b"\x02" + mac)
-    assert not verify(ke, payload, general)  # keys of ordered payloads take no other seal
+    assert verify(ke, header + payload + b"\x02" + mac) is None
+    assert verify(ke, payload + general) is None  # keys of ordered payloads take no other seal
     # and no key but the outputs' and the grants' takes that seal: not a stop's, say
-    assert opener.open("cosim/r/master/stop", payload, sealer.bare_sealer("cosim/r/master/stop")(payload))[0] \
-        .startswith("an output's seal")
+    stop = "cosim/r/master/stop"
+    assert opener.open(stop, sealer.bare_sealer(stop)(payload), None)[0].startswith("no seal")
     grant = "cosim/r/master/grant"
-    assert opener.open(grant, payload, sealer.bare_sealer(grant)(payload)) == (None, [payload])
-    assert opener.open(grant, payload, bare)[0].startswith("bad MAC")  # an output's seal moved to a grant's key
+    assert opener.open(grant, sealer.bare_sealer(grant)(payload), None) == (None, [payload])
+    assert opener.open(grant, sealed, None)[0].startswith("bad MAC")  # an output's seal moved to a grant's key
     assert opener.open(ke, payload, general) == (None, [payload])  # the general seal opens on the general path
     # where observers take outputs (cosim record): the MAC alone, the copies are theirs to refuse
-    assert opener.open(ke, payload, bare) == (None, [payload])
-    assert opener.open(ke, payload + b" ", bare)[0].startswith("bad MAC")
+    assert opener.open(ke, sealed, None) == (None, [payload])
+    altered = sealed[:1] + b"[" + sealed[2:]
+    assert opener.open(ke, altered, None)[0].startswith("bad MAC")
+    assert opener.open(ke, payload, None)[0].startswith("no seal")  # an output sent without the key
 
 
 def test_the_data_plane_takes_each_peer_output_once_and_in_order() -> None:
