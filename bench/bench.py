@@ -58,17 +58,20 @@ def mono(quick: bool) -> dict[str, float]:
 
 
 def overheads(repeats: int, duration: float) -> list[dict[str, float]]:
-    """Per scheme: per-step time of plain, recorded and recorded + viewed runs, interleaved."""
+    """Per scheme: per-step time of plain, recorded and recorded + viewed runs, interleaved, the
+    order rotating from repeat to repeat (a fixed order lets the VM's drift pose as a cost)."""
     rows = []
+    kinds = {"plain": {"record": False}, "recorded": {"record": True}, "viewed": {"record": True, "view": True}}
+    names = list(kinds)
     for scheme in ("jacobi", "iterative"):
-        times: dict[str, list[float]] = {"plain": [], "recorded": [], "viewed": []}
-        for _ in range(repeats):
-            times["plain"].append(distributed(scheme, 1e-4, duration, record=False)["per_step_us"])
-            times["recorded"].append(distributed(scheme, 1e-4, duration, record=True)["per_step_us"])
-            times["viewed"].append(distributed(scheme, 1e-4, duration, record=True, view=True)["per_step_us"])
+        times: dict[str, list[float]] = {k: [] for k in kinds}
+        for r in range(repeats):
+            for kind in names[r % 3:] + names[:r % 3]:
+                times[kind].append(distributed(scheme, 1e-4, duration, scenario=PAPER, **kinds[kind])["per_step_us"])
         med = {k: statistics.median(v) for k, v in times.items()}
         low = {k: min(v) for k, v in times.items()}  # the least disturbed run of each kind
-        rows.append({"scheme": scheme, "runs": times, "median_us": med, "min_us": low,
+        rows.append({"scheme": scheme, "scenario": PAPER.stem, "duration_s": duration, "runs": times,
+                     "median_us": med, "min_us": low,
                      "recording_pct": 100 * (med["recorded"] / med["plain"] - 1),
                      "view_pct": 100 * (med["viewed"] / med["recorded"] - 1),
                      "recording_min_pct": 100 * (low["recorded"] / low["plain"] - 1),
@@ -272,9 +275,9 @@ def main() -> int:
                          lambda day: f"python bench/bench.py, targets re-measured with --only-targets on {day}",
                          replace=True)
     if args.only_overheads:
-        return remeasure(args.out, "overheads", lambda: overheads(args.repeats, 0.45),
-                         lambda day: f"python bench/bench.py, overheads re-measured with --only-overheads --repeats "
-                                     f"{args.repeats} on {day}", replace=True, lowlatency=False)
+        return remeasure(args.out, "overheads", lambda: overheads(args.repeats, 2.0),
+                         lambda day: f"; overheads re-measured with --only-overheads --repeats {args.repeats} on {day}",
+                         lowlatency=False)
     scale = 0.1 if args.quick else 1.0
     started = time.perf_counter()
     res: dict = {"date": datetime.now(UTC).isoformat(), "cpu": cpu_model(), "quick": args.quick,
@@ -313,7 +316,7 @@ def main() -> int:
             d = distributed(scheme, h, duration, record=True, scenario=path)
             res["distributed"].append(d)
             print(f"distributed {scheme} h={h:g}: {d['per_step_us']:.0f} us/step", file=sys.stderr, flush=True)
-    res["overheads"] = overheads(1 if args.quick else args.repeats, 0.45 * (0.5 if args.quick else 1.0))
+    res["overheads"] = overheads(1 if args.quick else args.repeats, 2.0 * scale)
     res["auth"] = auth_cost(1 if args.quick else args.repeats, 0.2 if args.quick else 2.0)
     seal_per_hop(2 if args.quick else 10)
     res["bench_wall_s"] = time.perf_counter() - started
@@ -333,6 +336,9 @@ def _pct(row: dict, key: str) -> str:
 def table(res: dict) -> str:
     m, rtt = res["mono"], res["zenoh_rtt"]
     repeats = len(res["overheads"][0]["runs"]["plain"])
+    first = res["overheads"][0]  # rows from before 2026-12-18 carry no scenario: the short one, 0.45 s
+    where = (f"{first['scenario']} scenario, {first['duration_s']:g} s simulated" if "scenario" in first
+             else "short scenario")
     t = res["targets"]
     lines = [f"Benchmark of {res['date'][:10]} on {res['cpu']} (2 cores), `{res['command']}`", "",
              "The main job, `cosim launch scenarios/paper.toml` (three processes on loopback, recording on), "
@@ -403,8 +409,8 @@ def table(res: dict) -> str:
                      f"{d['mean_iterations']:.2f} |")
     lines += ["", f"Paper, 5 s simulated on an i9-9900: co-simulation at h = 1e-4 s {PAPER_COSIM_S} s, monolithic "
               f"{PAPER_MONO_S} s (its step not stated).",
-              "", f"Observer overheads: short scenario, h = 1e-4 s, three processes, {repeats} "
-              "interleaved runs of each kind, median (min) per macro step:", "",
+              "", f"Observer overheads: {where}, h = 1e-4 s, three processes, {repeats} "
+              "interleaved runs of each kind (the order rotating), median (min) per macro step:", "",
               "| scheme | plain [us/step] | MCAP recorded [us/step] | recorded + Rerun view (save) [us/step] | "
               "recording | view on top of it |", "|---|---|---|---|---|---|"]
     for o in res["overheads"]:
