@@ -48,8 +48,8 @@ SEAL_BYTES = _HEADER.size + MAC_BYTES
 # after the last one it took from that sender), so their seal is the MAC alone: version 2, its own
 # MAC domain (a version-1 seal can never pass for one). It saves the header and the sequence
 # bookkeeping on every hop of the critical path (bench/bench_seal.py). It travels as the payload's
-# last BARE_SEAL_BYTES, not in Zenoh's attachment: an attachment cost ~4 us a hop here (its own
-# buffer through zenoh-python each way), about as much as the MAC itself (bench/bench_seal.py). The master's grants take it
+# last BARE_SEAL_BYTES, not in Zenoh's attachment (a bare-Zenoh ping-pong: +3.7 us a hop with a
+# 17-byte attachment; whole runs resolve no difference, docs/protocol.md "Trust"). The master's grants take it
 # too: a grant only ever raises what a participant may step to (it takes the highest it saw), so
 # a copy of one, in any order, changes nothing; without a sequence a grant sent again after one
 # was lost is taken at once (a version-1 sequence would hold it back until the lost one came).
