@@ -66,7 +66,7 @@ def overheads(repeats: int, duration: float) -> list[dict[str, float]]:
     for scheme in ("jacobi", "iterative"):
         times: dict[str, list[float]] = {k: [] for k in kinds}
         for r in range(repeats):
-            for kind in names[r % 3:] + names[:r % 3]:
+            for kind in names[r % len(names):] + names[:r % len(names)]:
                 times[kind].append(distributed(scheme, 1e-4, duration, scenario=PAPER, **kinds[kind])["per_step_us"])
         med = {k: statistics.median(v) for k, v in times.items()}
         low = {k: min(v) for k, v in times.items()}  # the least disturbed run of each kind

@@ -151,14 +151,14 @@ class _Keyed:
         self._limit = limit
         self._purpose = purpose
         self._algorithm = algorithm
-        self.bases: dict[str, Any] = {}
+        self._bases: dict[str, Any] = {}
 
     def base(self, key_expr: str) -> Any:
-        base = self.bases.get(key_expr)
+        base = self._bases.get(key_expr)
         if base is None:
             base = _mac(self._key, self._purpose, key_expr.encode() + b"\0", self._algorithm)
-            if len(self.bases) < self._limit:
-                self.bases[key_expr] = base
+            if len(self._bases) < self._limit:
+                self._bases[key_expr] = base
         return base
 
     def mac(self, key_expr: str, header: bytes, payload: bytes) -> bytes:
@@ -273,14 +273,13 @@ class Opener:
         (cosim.dataplane.Outputs). Those keys take no other seal on the data plane's receiver
         (cosim.transport), and no key but theirs (``ORDERED_SUFFIXES``) takes this one anywhere
         (:meth:`open`)."""
-        keyed, equal, cut, mac_at = self._bare, hmac.compare_digest, -BARE_SEAL_BYTES, -MAC_BYTES
-        bases = keyed.bases
+        base, prefix, equal, cut = self._bare.base, _BARE_PREFIX, hmac.compare_digest, -BARE_SEAL_BYTES
 
         def verify(key_expr: str, message: bytes) -> bytes | None:
             payload = message[:cut]
-            h = (bases.get(key_expr) or keyed.base(key_expr)).copy()
+            h = base(key_expr).copy()
             h.update(payload)
-            return payload if equal(message[mac_at:], h.digest()) and message[cut:mac_at] == _BARE_PREFIX else None
+            return payload if equal(message[cut:], prefix + h.digest()) else None
         return verify
 
 

@@ -167,7 +167,7 @@ class Checked(Participant):
         self.init_timeout = init_timeout_s
         self.scenario = scenario
         self.y0: np.ndarray | None = None
-        # (step key, inputs as bytes, outputs, observed, work, compute, inputs) not yet checked
+        # (step key, outputs, observed, work, compute, inputs) not yet checked
         self.pending: deque[tuple[Any, ...]] = deque()
         # the blocks in seq order: one after a gap waits for the lost one, asked for again (a
         # participant numbers its records from 1)
@@ -196,13 +196,13 @@ class Checked(Participant):
         gap_open = bool(order.held)
         for block in order.take(rows):
             # one tuple per record, made per block in bulk: end_step, once per record, only unpacks
-            ins, n_rows = block["inputs"], block["input_rows"].tolist()
+            ins = block["inputs"]
             self.pending.extend(zip(
                 zip(block["step"].tolist(), block["iteration"].tolist(), block["flags"].tolist(),
                     block["micro_index"].tolist(), block["n_micro"].tolist(), strict=True),
-                [ins[i, :r].tobytes() for i, r in enumerate(n_rows)], list(block["outputs"].copy()),
-                list(block["observe"]), block["work"].tolist(), block["compute_s"].tolist(),
-                [ins[i, :r] for i, r in enumerate(n_rows)], strict=True))
+                list(block["outputs"].copy()), list(block["observe"]), block["work"].tolist(),
+                block["compute_s"].tolist(), [ins[i, :r] for i, r in enumerate(block["input_rows"].tolist())],
+                strict=True))
         if order.held:  # a block before the ones held was lost on the way: ask for it again
             if not gap_open:
                 self.inbox.log.warning("%s's records %d..%d did not arrive before %d..%d: asking for them again",
@@ -276,7 +276,7 @@ class Checked(Participant):
                 self.inbox.wait(self, "results", self.waiting_since + wait, what)
             finally:
                 self.waiting_since = None
-        key, used, outputs, observe, work, compute, rows = self.pending.popleft()
+        key, outputs, observe, work, compute, rows = self.pending.popleft()
         if key != (macro, iteration, flags, step, n_micro):
             gap = self.order.gap
             lost = "" if gap is None else (f" (its records {gap[0]}..{gap[1] - 1} never arrived, asked for again "
@@ -284,7 +284,7 @@ class Checked(Participant):
             raise CouplingError(f"{self.name}'s record says step {key[0]} iteration {key[1]} (flags {key[2]}, micro "
                                 f"steps {key[3]}+{key[4]}); the master's copy of the algorithm took step {macro} "
                                 f"iteration {iteration} (flags {flags}, micro steps {step}+{n_micro})" + lost)
-        if coeffs.shape != rows.shape or coeffs.tobytes() != used:
+        if coeffs.shape != rows.shape or coeffs.tobytes() != rows.tobytes():
             diff = float(np.max(np.abs(rows - coeffs))) if rows.shape == coeffs.shape else float("nan")
             raise CouplingError(f"{self.name} stepped step {macro} iteration {iteration} with inputs that differ from "
                                 f"the ones the master computed from the recorded outputs (max |difference| "

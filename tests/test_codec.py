@@ -239,7 +239,6 @@ def test_a_low_latency_session_refuses_in_one_line_what_its_transport_would_lose
         a.close()
 
 
-
 def _zenoh_pools(argv: list[str], env: dict[str, str]) -> set[str]:
     """The Zenoh runtimes (thread name prefixes) of a real process of ours once its session is open."""
     from cosim.transport import free_port
