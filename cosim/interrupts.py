@@ -9,7 +9,9 @@ the normal case, not a reason to give up on the summary.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -43,6 +45,7 @@ class _State:
     deferring = 0
     pending: Interrupted | None = None
     parent = 0
+    quick_exit = False
 
 
 _state = _State()
@@ -68,6 +71,17 @@ def install() -> None:
     for sig in SIGNALS:
         signal.signal(sig, _handler)
     _state.installed = True
+    no_collection_at_exit()
+
+
+def no_collection_at_exit() -> None:
+    """At this process's exit, no garbage collection over every object it ever made: over numba's
+    type system alone that takes ~0.2 s of CPU, in every process of a run (``bench/startup.py``).
+    Outputs are closed explicitly before, never left to a finalizer at exit; what dies at exit is
+    still freed by reference counting, and the exit handlers still run."""
+    if not _state.quick_exit:
+        _state.quick_exit = True
+        atexit.register(gc.freeze)
 
 
 def finishing() -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
 from pathlib import Path
 
 import numba
@@ -31,4 +32,22 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     _base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "cosim-numba"
     numba.config.CACHE_DIR = str(_base / source_hash())
 
+
+
+def _skip_blas_probe() -> None:
+    """numba's first compile or cache load in a process imports ``numba.np.arraymath``, which
+    probes for a BLAS by importing ``scipy.linalg`` (0.3 s of CPU, ``numpy.f2py`` with it) only to
+    pick the inner product of ``np.convolve`` and ``np.correlate``. No kernel of ours calls BLAS or
+    those, so the probe is answered "none" at no cost; ``scipy.linalg`` itself imports as usual
+    afterwards (np.dot or np.linalg in a kernel would still find it: numba asks again there)."""
+    if "scipy.linalg" in sys.modules or "numba.np.arraymath" in sys.modules:
+        return
+    sys.modules["scipy.linalg"] = None  # type: ignore[assignment]  # an import of it raises ImportError
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        del sys.modules["scipy.linalg"]
+
+
+_skip_blas_probe()
 njit = numba.njit

@@ -73,12 +73,14 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
            template: type[Participant], init_timeout_s: float, idle_timeout_s: float, log: logging.Logger,
            endpoint: str, instance: str) -> int:
     run = bus.run
-    # numba's first call in a process costs ~0.3 s (its type system, then the cached kernel): pay
-    # it now, while the master starts, not between init and ready (the other waits on it)
-    algorithms.warm_up()
     remind = Reminder(log.info)
     start_master = f"start `cosim master SCENARIO --out DIR --run {run}` (or a router) there"
-    # the duplicate check below only sees the network once the session has joined it
+    # numba's first call in a process (0.2-0.7 s: its type system, then the cached kernels) now,
+    # while the master starts, not between init and ready (the other waits on it)
+    linked = time.monotonic() if bus.connected_peers() else None
+    algorithms.warm_up()
+    # the duplicate check below only sees the network once the session has joined it, and has
+    # had 0.1 s to receive the liveliness tokens already declared there
     joined_by = time.monotonic() + init_timeout_s
     while bus.connected_peers() == 0:
         left = joined_by - time.monotonic()
@@ -87,7 +89,9 @@ def _serve(factory: Callable[[Scenario], Participant], name: str, role: str, bus
             return EXIT_USAGE
         remind(f"waiting for a Zenoh peer on {endpoint} ({left:.0f} s left): {start_master}")
         time.sleep(0.02)
-    time.sleep(0.1)  # and has received the liveliness tokens already declared there
+    if linked is None:
+        linked = time.monotonic()
+    time.sleep(max(0.0, linked + 0.1 - time.monotonic()))
     others = bus.alive(bus.key(name, "alive/*"))
     if others:
         log.error("a participant named %r is already in run %r (%s); not starting a second one", name, run,

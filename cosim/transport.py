@@ -141,6 +141,12 @@ def lowlatency() -> bool:
     return value in ("1", "true", "yes")
 
 
+def wired() -> bool:
+    """Whether every process of the run dials every process it links with by its own --connect
+    (``COSIM_WIRED=1``, as in every process ``cosim launch`` starts), never through gossip."""
+    return os.environ.get("COSIM_WIRED", "").strip().lower() in ("1", "true", "yes")
+
+
 def _env_file(name: str) -> str | None:
     value = os.environ.get(name, "").strip()
     if value and not os.path.isfile(value):
@@ -224,10 +230,17 @@ def config(mode: str = "peer", listen: Iterable[str] = (), connect: Iterable[str
     # Keep retrying a connect endpoint that is not up yet instead of failing at open.
     conf.insert_json5("connect/exit_on_failure", "false")
     conf.insert_json5("connect/timeout_ms", "-1")
-    # Zenoh's default scouting/delay (500 ms) and connect retries (from 1 s) stay: without the
-    # wait and with retries from 50 ms (commit 992e398, a launch 0.45 s shorter), the peer-mode
-    # namespace test (tests/test_deploy.py) twice found robot and workpiece never announcing
-    # through the router within 60 s, a failure not seen before that change.
+    # Zenoh's open waits scouting/delay (500 ms) when a connect endpoint is not up yet, and retries
+    # it from 1 s: the processes of a launch start together, so a participant whose peer is still
+    # importing paid both. Where every process dials every other itself (COSIM_WIRED, which launch
+    # sets) nothing needs the wait: no wait, retries from 50 ms (bench/startup.py). Elsewhere the
+    # defaults stay: with them off everywhere (commit 992e398), the peer-mode namespace test
+    # (tests/test_deploy.py), where peers meet through a router's gossip, twice found robot and
+    # workpiece never announcing within 60 s, a failure not seen before that change.
+    if wired():
+        conf.insert_json5("scouting/delay", "0")
+        conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 1000,
+                                                       "period_increase_factor": 2}))
     # Two peers that learn of each other by gossip both dial by default; with the door (Zenoh's
     # user/password) the duplicate is refused on both sides and they stay unlinked (Zenoh issue
     # 2577, fix not released in 1.10): the peer-mode namespace test lost the master-workpiece

@@ -25,28 +25,12 @@ from cosim.participant import Participant
 from cosim.scenario import Scenario
 from cosim.timeseries import TimeSeriesWriter
 
+# the roles by name, also the master's (harness.PARTICIPANTS): explicit re-exports
+from master_node.roles import PARTICIPANTS as PARTICIPANTS
+from master_node.roles import node_module as node_module
+from master_node.roles import unknown_participants as unknown_participants
+
 FLUSH_S = 1.0  # at most this long between two writes of rows: what a kill -9 can lose
-
-# Which class implements each role (its ports and columns); an FMU the scenario's section names
-# takes the native model's place (``[robot] fmu``, cosim.fmu).
-PARTICIPANTS = {
-    "robot": "robot_node.participant:RobotParticipant",
-    "workpiece": "workpiece_node.participant:WorkpieceParticipant",
-    "fixture": "fixture_node.participant:FixtureParticipant",
-}
-
-
-def node_module(role: str) -> str:
-    """The package whose ``python -m`` runs the role's participant process."""
-    return PARTICIPANTS[role].partition(":")[0].rsplit(".", 1)[0]
-
-
-def unknown_participants(sc: Scenario) -> str | None:
-    """A one-line refusal if the scenario names a participant no model implements."""
-    bad = [n for n in sc.participants if n not in PARTICIPANTS]
-    if bad:
-        return f"cosim.participants: {', '.join(map(repr, bad))}: expected models of {', '.join(PARTICIPANTS)}"
-    return None
 
 
 def participant_class(role: str) -> type[Participant]:

@@ -82,6 +82,10 @@ def collect(bus: Bus, timeout_s: float, endpoint: str,
     template = {r: (harness.participant_class(r).inputs, harness.participant_class(r).outputs) for r in roles}
     inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     bus.subscribe(bus.key("*", "announce"), lambda key, payload: inbox.put(payload))
+    # numba's first call (0.2-0.7 s) while the participants start, not at the first step (the
+    # master's check would trail the data plane by that much, and a short run end that late), and
+    # after the subscription: an announcement made meanwhile waits in the inbox
+    algorithms.warm_up()
     accepted: dict[str, Announce] = {}
     deadline = time.monotonic() + timeout_s
     remind = Reminder(log.info)
@@ -326,8 +330,6 @@ def _main(argv: list[str] | None) -> int:
     try:
         bus.token("master", uuid.uuid4().hex[:12])
         reach = endpoints(args.connect, "COSIM_CONNECT") or endpoints(args.listen, "COSIM_LISTEN") or [DEFAULT_ENDPOINT]
-        if sc["cosim"]["scheme"] in ("iterative", "parallel-iterative"):
-            algorithms.warm_up()  # numba's first call (~0.3 s) while the participants start, not after
         expected = expected_ports(sc)
         roles = tuple(expected)
         announced = collect(bus, args.init_timeout, reach[0], expected)

@@ -35,7 +35,7 @@ class RunFailedError(Exception):
 
 
 def _known_participants(sc: Scenario) -> None:
-    from master_node.harness import unknown_participants
+    from master_node.roles import unknown_participants
 
     if (problem := unknown_participants(sc)) is not None:
         raise UserError(problem)
@@ -396,7 +396,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     from cosim import auth, interrupts
     from cosim.transport import check_run_id, free_port
-    from master_node.harness import node_module
+    from master_node.roles import node_module
 
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
     _check_fmu(sc)
@@ -428,6 +428,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     env = {k: v for k, v in os.environ.items() if k not in ("COSIM_KEY_FILE", "COSIM_KEY_FD")}
     env.update(PYTHONUNBUFFERED="1")
     env["COSIM_LOWLATENCY"] = transport
+    env["COSIM_WIRED"] = "1"  # so no session waits for Zenoh's scouting (cosim.transport.config)
     env.setdefault("COSIM_ZENOH_AUTH", "1")  # the door too: launch wires its processes explicitly
     if key is not None and not user_key and env["COSIM_ZENOH_AUTH"].strip().lower() in ("1", "true", "yes"):
         # a key only these children hold, a door that admits no one else, loopback links: a seal on
@@ -1044,6 +1045,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _process_command(argv[0], argv[1:])
     warnings.showwarning = _keep_warning
     _WARNINGS.clear()
+    from cosim import interrupts
+
+    interrupts.no_collection_at_exit()
     try:
         args = build_parser().parse_args(argv)
         if args.command in ZENOH_COMMANDS:
@@ -1051,8 +1055,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = int(args.func(args))
         for line in _WARNINGS:  # a failed command says its one error line only
             print(line, file=sys.stderr)
-        from cosim import interrupts
-
         interrupts.done()
         return code
     except (UserError, ScenarioError, MissingExtraError) as exc:

@@ -1,0 +1,124 @@
+"""What a ``cosim launch`` costs besides its stepping: the phases of a run of 100 macro steps.
+
+    python bench/startup.py [--rounds 8] [--scheme jacobi] [--out bench/results/startup.json] [TREE ...]
+
+Each run is ``cosim launch scenarios/paper.toml`` for 0.01 s simulated at h = 1e-4 s (recording on,
+as a user runs it), so nearly all of its time is start and end. Reported, from the launch's start,
+median over the rounds: the launch's first line (its own imports and checks), each participant
+joined (the master took its announcement), ready (its model built), the data plane up, the
+participants' stop (the master checked the last records) and the command's exit; beside them
+the floor, the same three interpreters started with numpy and Zenoh imported and one session
+each opened (``python -c``), in the same rounds. With several source trees (checkouts of two
+commits, ``git worktree add``), each round runs each tree once, the order rotating, and the
+trees after the first are compared with it per round: so the VM's drift falls on all alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(\d{3}) (\w+): (.*)$")
+PHASES = ("launch line", "first joined", "last joined", "last ready", "data plane up", "stop", "exit")
+FLOOR = ("import numpy, zenoh; c = zenoh.Config(); c.insert_json5('scouting/multicast/enabled', 'false'); "
+         "c.insert_json5('listen/endpoints', '[\"tcp/127.0.0.1:0\"]'); s = zenoh.open(c); s.close()")
+
+
+def _wall(date: str, ms: str) -> float:
+    return time.mktime(time.strptime(date, "%Y-%m-%d %H:%M:%S")) + int(ms) / 1000.0
+
+
+def phases(tree: Path, scheme: str) -> dict[str, float]:
+    with tempfile.TemporaryDirectory(prefix="cosim-startup-") as tmp:
+        out = Path(tmp) / "run"
+        cmd = [sys.executable, "-m", "cosim.cli", "launch", str(ROOT / "scenarios" / "paper.toml"), "--out", str(out),
+               "--quiet", "--set", "scenario.duration_s=0.01", "--set", "cosim.macro_step_s=1e-4",
+               "--set", f"cosim.scheme={scheme}"]
+        t0 = time.time()
+        proc = subprocess.Popen(cmd, cwd=tree, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        first_line = None
+        lines = []
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if first_line is None:
+                first_line = time.time()
+            lines.append(line)
+        proc.wait(timeout=120)
+        end = time.time()
+        if proc.returncode != 0:
+            raise SystemExit(f"error: {tree}: launch exited {proc.returncode}:\n{''.join(lines)}")
+        seen: dict[str, list[float]] = {"joined": [], "ready": [], "data plane": [], "stop": []}
+        texts = lines + [ln for log in (out / "logs").glob("*.log") for ln in log.read_text().splitlines()]
+        for text in texts:
+            m = STAMP.match(text.strip())
+            if not m:
+                continue
+            when, what = _wall(m[1], m[2]), m[4]
+            for key in seen:
+                if (key == "joined" and " joined: " in what) or (key != "joined" and what.startswith(key)):
+                    seen[key].append(when)
+        # log stamps are to the millisecond of wall time; the launch's start is time.time() too
+        return {"launch line": (first_line or end) - t0, "first joined": min(seen["joined"]) - t0,
+                "last joined": max(seen["joined"]) - t0, "last ready": max(seen["ready"]) - t0,
+                "data plane up": max(seen["data plane"]) - t0, "stop": min(seen["stop"]) - t0, "exit": end - t0}
+
+
+def floor() -> float:
+    t0 = time.time()
+    procs = [subprocess.Popen([sys.executable, "-c", FLOOR]) for _ in range(3)]
+    for p in procs:
+        p.wait(timeout=60)
+    return time.time() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("trees", nargs="*", default=[str(ROOT)], help="source trees to run (default: this one)")
+    ap.add_argument("--rounds", type=int, default=8)
+    ap.add_argument("--scheme", default="jacobi")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "startup.json"))
+    args = ap.parse_args()
+    trees = [Path(t).resolve() for t in args.trees]
+    os.environ.pop("COSIM_KEY_FILE", None)
+    for tree in trees:  # a first run each: the numba cache is keyed on the sources
+        phases(tree, args.scheme)
+    runs: dict[str, list[dict[str, float]]] = {str(t): [] for t in trees}
+    floors = []
+    for r in range(args.rounds):
+        floors.append(floor())
+        for tree in trees[r % len(trees):] + trees[:r % len(trees)]:
+            runs[str(tree)].append(phases(tree, args.scheme))
+        print(f"round {r + 1}: " + ", ".join(f"{Path(t).name} {v[-1]['exit']:.2f} s" for t, v in runs.items())
+              + f"; floor {floors[-1]:.2f} s", file=sys.stderr, flush=True)
+    res: dict[str, object] = {"when": datetime.now(UTC).isoformat(timespec="seconds"), "scheme": args.scheme,
+                              "rounds": args.rounds, "floor_s": statistics.median(floors), "floor_runs_s": floors,
+                              "trees": {}}
+    first = runs[str(trees[0])]
+    for tree, rs in runs.items():
+        entry = {p: statistics.median(x[p] for x in rs) for p in PHASES}
+        if tree != str(trees[0]):
+            ratios = [b["exit"] / a["exit"] for a, b in zip(first, rs, strict=True)]
+            entry["exit_ratio_median"] = statistics.median(ratios)
+            entry["faster_rounds"] = sum(q < 1 for q in ratios)
+        res["trees"][tree] = {"median_s": entry, "runs": rs}  # type: ignore[index]
+    Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+    print(f"floor (three interpreters with numpy and zenoh, a session each): {res['floor_s']:.2f} s")
+    for tree, d in res["trees"].items():  # type: ignore[attr-defined]
+        m = d["median_s"]
+        extra = (f"  (exit ratio to the first {m['exit_ratio_median']:.3f}, faster in {m['faster_rounds']} of "
+                 f"{args.rounds})") if "exit_ratio_median" in m else ""
+        print(f"{tree}: " + ", ".join(f"{p} {m[p]:.2f}" for p in PHASES) + extra)
+
+
+if __name__ == "__main__":
+    main()
