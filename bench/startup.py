@@ -1,6 +1,6 @@
 """What a ``cosim launch`` costs besides its stepping: the phases of a run of 100 macro steps.
 
-    python bench/startup.py [--rounds 8] [--scheme jacobi] [--out bench/results/startup.json] [TREE ...]
+    python bench/startup.py [--rounds 8] [--scheme jacobi] [--duration 0.01] [--out bench/results/startup.json] [TREE ...]
 
 Each run is ``cosim launch scenarios/paper.toml`` for 0.01 s simulated at h = 1e-4 s (recording on,
 as a user runs it), so nearly all of its time is start and end. Reported, from the launch's start,
@@ -11,6 +11,7 @@ the floor, the same three interpreters started with numpy and Zenoh imported and
 each opened (``python -c``), in the same rounds. With several source trees (checkouts of two
 commits, ``git worktree add``), each round runs each tree once, the order rotating, and the
 trees after the first are compared with it per round: so the VM's drift falls on all alike.
+``--duration 5``: the whole command of the README's targets instead (with ``--scheme``).
 """
 
 from __future__ import annotations
@@ -38,11 +39,11 @@ def _wall(date: str, ms: str) -> float:
     return time.mktime(time.strptime(date, "%Y-%m-%d %H:%M:%S")) + int(ms) / 1000.0
 
 
-def phases(tree: Path, scheme: str) -> dict[str, float]:
+def phases(tree: Path, scheme: str, duration: float = 0.01) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="cosim-startup-") as tmp:
         out = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "cosim.cli", "launch", str(ROOT / "scenarios" / "paper.toml"), "--out", str(out),
-               "--quiet", "--set", "scenario.duration_s=0.01", "--set", "cosim.macro_step_s=1e-4",
+               "--quiet", "--set", f"scenario.duration_s={duration!r}", "--set", "cosim.macro_step_s=1e-4",
                "--set", f"cosim.scheme={scheme}"]
         t0 = time.time()
         proc = subprocess.Popen(cmd, cwd=tree, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -86,6 +87,7 @@ def main() -> None:
     ap.add_argument("trees", nargs="*", default=[str(ROOT)], help="source trees to run (default: this one)")
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--scheme", default="jacobi")
+    ap.add_argument("--duration", type=float, default=0.01, help="simulated seconds (default 0.01: 100 macro steps)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "startup.json"))
     args = ap.parse_args()
     trees = [Path(t).resolve() for t in args.trees]
@@ -97,10 +99,11 @@ def main() -> None:
     for r in range(args.rounds):
         floors.append(floor())
         for tree in trees[r % len(trees):] + trees[:r % len(trees)]:
-            runs[str(tree)].append(phases(tree, args.scheme))
+            runs[str(tree)].append(phases(tree, args.scheme, args.duration))
         print(f"round {r + 1}: " + ", ".join(f"{Path(t).name} {v[-1]['exit']:.2f} s" for t, v in runs.items())
               + f"; floor {floors[-1]:.2f} s", file=sys.stderr, flush=True)
     res: dict[str, object] = {"when": datetime.now(UTC).isoformat(timespec="seconds"), "scheme": args.scheme,
+                              "duration_s": args.duration,
                               "rounds": args.rounds, "floor_s": statistics.median(floors), "floor_runs_s": floors,
                               "trees": {}}
     first = runs[str(trees[0])]
