@@ -89,6 +89,7 @@ CASES: dict[str, Case] = {
     "launch-lease-soon": Case(launch(), ("COSIM_LEASE_S = 'soon'",), {"COSIM_LEASE_S": "soon"}),
     "launch-connect-garbage": Case(launch(), ("COSIM_CONNECT = 'nowhere'",), {"COSIM_CONNECT": "nowhere"}),
     "launch-lowlatency-maybe": Case(launch(), ("COSIM_LOWLATENCY = 'maybe'",), {"COSIM_LOWLATENCY": "maybe"}),
+    "robot-wired-maybe": Case(["robot", "--run", "r"], ("COSIM_WIRED = 'maybe'",), {"COSIM_WIRED": "maybe"}),
     "launch-lowlatency-init-too-large": Case(launch("--set", "scenario.description=" + "x" * 50_000),
                                              ("COSIM_LOWLATENCY = '1'", "more than the 48000", "set 0"),
                                              {"COSIM_LOWLATENCY": "1"}),
