@@ -68,6 +68,9 @@ def phases(tree: Path, scheme: str, duration: float = 0.01) -> dict[str, float]:
             for key in seen:
                 if (key == "joined" and " joined: " in what) or (key != "joined" and what.startswith(key)):
                     seen[key].append(when)
+        missing = [k for k, v in seen.items() if not v]
+        if missing:
+            raise SystemExit(f"error: {tree}: no {', '.join(missing)} line in the run's logs (the log format changed?)")
         # log stamps are to the millisecond of wall time; the launch's start is time.time() too
         return {"launch line": (first_line or end) - t0, "first joined": min(seen["joined"]) - t0,
                 "last joined": max(seen["joined"]) - t0, "last ready": max(seen["ready"]) - t0,
