@@ -30,6 +30,8 @@ from cosim.participant import Participant, Port
 from cosim.transport import Bus
 from schemas.messages import Announce, Init, Resend
 
+SLOW_READY_S = 2.0  # a ready later than this (from a warm cache: 0.05 s) is said to be a compile
+
 DEADLINE_SLACK_S = 0.5  # records arrive in blocks every FLUSH_AGE_S at most; the master waits this much longer
 ASK_S = 0.25  # a resend is asked again at most this often while the gap stays open
 # A participant whose records the master has waited this long for, with nothing arriving, is
@@ -85,11 +87,17 @@ class Inbox:
                     member.nudge()
         return None
 
-    def wait(self, member: Checked, kind: str, deadline: float, what: str) -> Any:
+    def wait(self, member: Checked, kind: str, deadline: float, what: str,
+             slow: tuple[float, str] | None = None) -> Any:
         """Dispatch messages until ``member`` has one of ``kind`` (``ready``: returned; ``results``:
-        its record queue is not empty). Any participant's error or loss raises."""
+        its record queue is not empty). Any participant's error or loss raises. ``slow``: (time,
+        line) said once if nothing has come by then (time.monotonic)."""
         while not (kind == "results" and member.pending):
-            item = self._next(deadline)
+            item = self._next(deadline if slow is None else min(deadline, slow[0]))
+            if item is None and slow is not None and time.monotonic() < deadline:
+                self.log.info("%s", slow[1])
+                slow = None
+                continue
             if item is None:
                 raise ParticipantLostError(f"{member.name} did not answer {what} within "
                                            f"{member.timeout if kind == 'results' else member.init_timeout:g} s")
@@ -239,7 +247,11 @@ class Checked(Participant):
         """The handshake's init/ready exchange: the scenario out, the outputs at t = 0 back."""
         self.bus.publish(self.name, Init(run=self.bus.run, name=self.name, instance=self.instance,
                                          scenario=self.scenario, u0=None if u0 is None else u0.tolist()))
-        ready = self.inbox.wait(self, "ready", time.monotonic() + self.init_timeout, "initialisation")
+        now = time.monotonic()
+        ready = self.inbox.wait(self, "ready", now + self.init_timeout, "initialisation",
+                                slow=(now + SLOW_READY_S, f"{self.name} is still initialising: the first run after an "
+                                      f"install or a change of the sources compiles the numba kernels (10-20 s, "
+                                      f"cached afterwards)"))
         if len(ready.outputs) != self.sizes[1] or len(ready.observe) != self.sizes[2]:
             raise ParticipantLostError(f"{self.name}'s ready has {len(ready.outputs)} outputs and "
                                        f"{len(ready.observe)} observed values, its announcement {self.sizes[1:]}")
