@@ -33,7 +33,6 @@ if "NUMBA_CACHE_DIR" not in os.environ:
     numba.config.CACHE_DIR = str(_base / source_hash())
 
 
-
 def _skip_blas_probe() -> None:
     """numba's first compile or cache load in a process imports ``numba.np.arraymath``, which
     probes for a BLAS by importing ``scipy.linalg`` (0.3 s of CPU, ``numpy.f2py`` with it) only to

@@ -83,7 +83,7 @@ def collect(bus: Bus, timeout_s: float, endpoint: str,
     inbox: queue.SimpleQueue[bytes] = queue.SimpleQueue()
     bus.subscribe(bus.key("*", "announce"), lambda key, payload: inbox.put(payload))
     # numba's first call (0.2-0.7 s) while the participants start, not at the first step (the
-    # master's check would trail the data plane by that much, and a short run end that late), and
+    # master's check would trail the data plane by that much, and a short run would end that late), and
     # after the subscription: an announcement made meanwhile waits in the inbox
     algorithms.warm_up()
     accepted: dict[str, Announce] = {}
