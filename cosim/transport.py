@@ -141,12 +141,6 @@ def lowlatency() -> bool:
     return value in ("1", "true", "yes")
 
 
-def wired() -> bool:
-    """Whether every process of the run dials every process it links with by its own --connect
-    (``COSIM_WIRED=1``, as in every process ``cosim launch`` starts), never through gossip."""
-    return os.environ.get("COSIM_WIRED", "").strip().lower() in ("1", "true", "yes")
-
-
 def _env_file(name: str) -> str | None:
     value = os.environ.get(name, "").strip()
     if value and not os.path.isfile(value):
@@ -330,6 +324,12 @@ def _on(name: str) -> bool:
 def door() -> bool:
     """Whether this process's sessions link only with holders of the run key (``COSIM_ZENOH_AUTH``)."""
     return _on("COSIM_ZENOH_AUTH")
+
+
+def wired() -> bool:
+    """Whether every process of the run dials every process it links with by its own --connect
+    (``COSIM_WIRED=1``, as in every process ``cosim launch`` starts), never through gossip."""
+    return _on("COSIM_WIRED")
 
 
 def _integral(endpoint: str) -> bool:

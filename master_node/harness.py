@@ -24,11 +24,7 @@ from cosim.coupling import Wiring, WiringError
 from cosim.participant import Participant
 from cosim.scenario import Scenario
 from cosim.timeseries import TimeSeriesWriter
-
-# the roles by name, also the master's (harness.PARTICIPANTS): explicit re-exports
-from master_node.roles import PARTICIPANTS as PARTICIPANTS
-from master_node.roles import node_module as node_module
-from master_node.roles import unknown_participants as unknown_participants
+from master_node.roles import PARTICIPANTS as PARTICIPANTS  # also the master's name for them
 
 FLUSH_S = 1.0  # at most this long between two writes of rows: what a kill -9 can lose
 

@@ -61,6 +61,7 @@ from cosim.usage import (
 )
 from master_node import harness
 from master_node.remote import Checked, Inbox, ParticipantLostError
+from master_node.roles import unknown_participants
 from master_node.watchdog import Watchdog, local_pid, wall_deadline
 from schemas.messages import Announce, Grant, Peer, Start, Stop
 
@@ -260,7 +261,7 @@ def _main(argv: list[str] | None) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if (problem := harness.unknown_participants(sc)) is not None:
+    if (problem := unknown_participants(sc)) is not None:
         print(f"error: {problem}", file=sys.stderr)
         return 2
     try:
