@@ -88,33 +88,51 @@ def extrapolation_coeffs(history: deque[np.ndarray], order: int) -> np.ndarray:
     """Polynomial in s = (t - t_n)/h through the last ``order + 1`` macro-point values (newest
     first in ``history``); lower order while the history is short."""
     order = min(order, len(history) - 1)
+    y0 = history[0]
     if order == 0:
-        return history[0][None, :].copy()
-    return _extrapolate(history[0], history[1], history[order], order)
+        return y0[None, :].copy()
+    c = np.empty((order + 1, y0.shape[0]))  # filled in place: a returned array costs numba ~0.5 us to box
+    _extrapolate(y0, history[1], history[order], order, c)
+    return c
 
 
 @njit(cache=True)
-def _extrapolate(y0: np.ndarray, y1: np.ndarray, y2: np.ndarray, order: int) -> np.ndarray:  # pragma: no cover
-    """:func:`extrapolation_coeffs` of order 1 (``y2`` unused) or 2 in one call (every copy of the
-    algorithm makes one per source and step), each value in numpy's order of operations:
-    ``y0 - y1``; ``1.5 y0 - 2 y1 + 0.5 y2`` and ``0.5 y0 - y1 + 0.5 y2`` from the left."""
-    n = y0.shape[0]
-    c = np.empty((order + 1, n))
-    for j in range(n):
+def _extrapolate(y0: np.ndarray, y1: np.ndarray, y2: np.ndarray, order: int, c: np.ndarray) -> None:  # pragma: no cover
+    """:func:`extrapolation_coeffs` of order 1 (``y2`` unused) or 2 into ``c`` in one call (every
+    copy of the algorithm makes one per source and step), each value in numpy's order of
+    operations: ``y0 - y1``; ``1.5 y0 - 2 y1 + 0.5 y2`` and ``0.5 y0 - y1 + 0.5 y2`` from the left."""
+    for j in range(y0.shape[0]):
         c[0, j] = y0[j]
         if order == 1:
             c[1, j] = y0[j] - y1[j]
         else:
             c[1, j] = 1.5 * y0[j] - 2.0 * y1[j] + 0.5 * y2[j]
             c[2, j] = 0.5 * y0[j] - y1[j] + 0.5 * y2[j]
-    return c
 
 
 def interpolation_coeffs(y0: np.ndarray, y1: np.ndarray) -> np.ndarray:
+    """The line from ``y0`` (s = 0) to ``y1`` (s = 1): rows ``y0`` and ``y1 - y0``."""
     c = np.empty((2, y0.shape[0]))
-    c[0] = y0
-    np.subtract(y1, y0, out=c[1])
+    _interpolate(y0, y1, c)  # one compiled call: 0.8 us against 1.7 for numpy's three
     return c
+
+
+@njit(cache=True)
+def _interpolate(y0: np.ndarray, y1: np.ndarray, c: np.ndarray) -> None:  # pragma: no cover
+    for j in range(y0.shape[0]):
+        c[0, j] = y0[j]
+        c[1, j] = y1[j] - y0[j]
+
+
+def at_one(c: np.ndarray) -> np.ndarray:
+    """The polynomial ``c`` (rows multiply s**i) at s = 1: ``c.sum(axis=0)``, which adds the rows
+    in order, the same way (0.9 us against 1.6 for two rows)."""
+    if len(c) == 1:
+        return c[0].copy()
+    x = c[0] + c[1]
+    for row in c[2:]:
+        x += row
+    return x
 
 
 def _check_steps(participants: Sequence[Participant]) -> None:
@@ -152,7 +170,8 @@ def port_residuals(out: np.ndarray, offset: int, y: np.ndarray, ref: np.ndarray,
 def warm_up() -> None:
     """Compile (or load from the cache) the kernels before stepping: not inside a step's deadline."""
     port_residuals(np.zeros(1), 0, np.zeros(1), np.zeros(1), np.ones(1), 0.0, np.zeros(1, np.int64))
-    _extrapolate(np.zeros(1), np.zeros(1), np.zeros(1), 1)
+    _extrapolate(np.zeros(1), np.zeros(1), np.zeros(1), 1, np.zeros((2, 1)))
+    _interpolate(np.zeros(1), np.zeros(1), np.zeros((2, 1)))
 
 
 def worse(a: float, b: float) -> float:
@@ -340,7 +359,7 @@ class Iterative(Master):
             p.save()
         self.acc.start_step()
         predicted = {p.name: self._extrapolated(p.name) for p in lagged}
-        x = _stack([predicted[p.name].sum(axis=0) for p in lagged]) if lagged else np.zeros(0)  # at s = 1
+        x = _stack([at_one(predicted[p.name]) for p in lagged]) if lagged else np.zeros(0)  # at s = 1
         start = {p.name: self.latest(p) for p in order}
         fresh: dict[str, np.ndarray] = {}
 
@@ -350,7 +369,6 @@ class Iterative(Master):
             return predicted[source]
 
         previous: dict[str, np.ndarray] | None = None
-        residual = np.full(self.n_ports, np.inf)
         converged = False
         k = 0
         single = len(lagged) == 1
@@ -421,9 +439,8 @@ class ParallelIterative(Master):
             p.save()
         self.acc.start_step()
         predicted = {p.name: self._extrapolated(p.name) for p in stacked}
-        x = np.concatenate([predicted[p.name].sum(axis=0) for p in stacked])  # predictions at s = 1
+        x = np.concatenate([at_one(predicted[p.name]) for p in stacked])  # predictions at s = 1
         start = {p.name: self.latest(p) for p in order}
-        residual = np.full(self.n_ports, np.inf)
         converged = False
         k = 0
         while True:
@@ -454,8 +471,7 @@ class ParallelIterative(Master):
 
 
 def make(participants: Sequence[Participant], cfg: CouplingConfig, wiring: Wiring | None = None) -> Master:
-    if cfg.scheme in ("iterative", "parallel-iterative"):
-        warm_up()
+    warm_up()
     cls = {"jacobi": Jacobi, "gauss-seidel": GaussSeidel, "iterative": Iterative,
            "parallel-iterative": ParallelIterative}[cfg.scheme]
     return cls(participants, cfg, wiring)
