@@ -36,6 +36,7 @@ from cosim import acceleration
 from cosim.coupling import Wiring, WiringError
 from cosim.jit import njit
 from cosim.participant import Participant, port_size
+from cosim.poly import at_one
 from cosim.scenario import Scenario
 
 
@@ -122,17 +123,6 @@ def _interpolate(y0: np.ndarray, y1: np.ndarray, c: np.ndarray) -> None:  # prag
     for j in range(y0.shape[0]):
         c[0, j] = y0[j]
         c[1, j] = y1[j] - y0[j]
-
-
-def at_one(c: np.ndarray) -> np.ndarray:
-    """The polynomial ``c`` (rows multiply s**i) at s = 1: ``c.sum(axis=0)``, which adds the rows
-    in order, the same way (0.9 us against 1.6 for two rows)."""
-    if len(c) == 1:
-        return c[0].copy()
-    x = c[0] + c[1]
-    for row in c[2:]:
-        x += row
-    return x
 
 
 def _check_steps(participants: Sequence[Participant]) -> None:

@@ -4,6 +4,8 @@ cosim.jit and cosim.newmark: the framework modules a model kernel may import."""
 
 from __future__ import annotations
 
+import numpy as np
+
 from cosim.jit import njit
 
 
@@ -18,4 +20,16 @@ def eval_poly(coef, s, col):
     return val
 
 
-__all__ = ["eval_poly"]
+def at_one(c: np.ndarray) -> np.ndarray:
+    """The input polynomial ``c`` at s = 1 (the end of the step): ``c.sum(axis=0)``, whose rows
+    numpy adds in order, added the same way (0.9 us against 1.6 for two rows, on every copy of
+    the algorithm's critical path)."""
+    if len(c) == 2:
+        return c[0] + c[1]  # type: ignore[no-any-return]
+    x = c[0].copy()
+    for i in range(1, len(c)):
+        x += c[i]
+    return x
+
+
+__all__ = ["eval_poly", "at_one"]

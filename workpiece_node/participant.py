@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from cosim.participant import Participant, Port
+from cosim.poly import at_one
 from cosim.scenario import Scenario, Sections
 from workpiece_node.cutting import FORCE_SIZE, P_OMEGA, Cutter
 from workpiece_node.model import (
@@ -95,7 +96,7 @@ class WorkpieceParticipant(Participant):
         # The tip-trajectory rings need no copy: a repeated step rewrites exactly the samples the
         # abandoned attempt wrote, and the ring holds the history plus one macro step.
         if self._coeffs is not None:
-            self.last_input[:] = self._coeffs.sum(axis=0)
+            self.last_input[:] = at_one(self._coeffs)
             self._coeffs = None
         self._saved = (self.state.copy(), self.step_index, self.fc.copy(), self.force.copy(),
                        self.mount_force.copy(), self.last_input.copy(), float(self._misses[0]))
