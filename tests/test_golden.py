@@ -164,3 +164,24 @@ def test_time_scales_are_bit_identical() -> None:
 
     for path, expected in ((SHORT, TIME_SCALES), (PAPER, PAPER_TIME_SCALES)):
         assert {k: float(v).hex() for k, v in report.time_scales(load(path)).items()} == expected
+
+
+def test_the_algorithms_array_pieces_do_numpys_arithmetic() -> None:
+    """Extrapolation and interpolation (one compiled call each) and the value at s = 1 (no reduce)
+    give the same floating-point numbers as the numpy expressions they stand for, on any platform:
+    every copy of the algorithm must take the same decisions from them."""
+    from collections import deque
+
+    from cosim import algorithms
+    from cosim.poly import at_one
+
+    rng = np.random.default_rng(7)
+    for _ in range(2000):
+        y0, y1, y2 = (rng.standard_normal(6) * 10.0 ** rng.uniform(-8, 8, 6) for _ in range(3))
+        c1 = algorithms.extrapolation_coeffs(deque([y0, y1]), 2)  # a short history lowers the order
+        assert np.array_equal(c1, np.stack([y0, y0 - y1]))
+        c2 = algorithms.extrapolation_coeffs(deque([y0, y1, y2]), 2)
+        assert np.array_equal(c2, np.stack([y0, 1.5 * y0 - 2.0 * y1 + 0.5 * y2, 0.5 * y0 - y1 + 0.5 * y2]))
+        assert np.array_equal(algorithms.interpolation_coeffs(y0, y1), np.stack([y0, y1 - y0]))
+        for c in (c1[:1], c1, c2):
+            assert np.array_equal(at_one(c), c.sum(axis=0))
