@@ -1,6 +1,7 @@
 """The input polynomial of a macro step (cosim.participant: ``coeffs[i, j]`` multiplies ``s**i``
-for input component ``j``), evaluated inside a model's micro-step kernel. Pure numerics, like
-cosim.jit and cosim.newmark: the framework modules a model kernel may import."""
+for input component ``j``): evaluated inside a model's micro-step kernel (``eval_poly``) and at the
+step's end (``at_one``, for the algorithm's predictions and a model's saved input). Pure numerics,
+like cosim.jit and cosim.newmark: the framework modules a model kernel may import."""
 
 from __future__ import annotations
 
