@@ -12,6 +12,8 @@ each opened (``python -c``), in the same rounds. With several source trees (chec
 commits, ``git worktree add``), each round runs each tree once, the order rotating, and the
 trees after the first are compared with it per round: so the VM's drift falls on all alike.
 ``--duration 5``: the whole command of the README's targets instead (with ``--scheme``).
+``--lane LABEL:VAR=VALUE[,VAR=VALUE]`` (repeatable) adds the first tree run with those environment
+variables as a lane of its own, e.g. ``--lane exec:COSIM_LAUNCH_FORK=0`` (children exec'd, not forked).
 """
 
 from __future__ import annotations
@@ -39,14 +41,15 @@ def _wall(date: str, ms: str) -> float:
     return time.mktime(time.strptime(date, "%Y-%m-%d %H:%M:%S")) + int(ms) / 1000.0
 
 
-def phases(tree: Path, scheme: str, duration: float = 0.01) -> dict[str, float]:
+def phases(tree: Path, scheme: str, duration: float = 0.01, env: dict[str, str] | None = None) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="cosim-startup-") as tmp:
         out = Path(tmp) / "run"
         cmd = [sys.executable, "-m", "cosim.cli", "launch", str(ROOT / "scenarios" / "paper.toml"), "--out", str(out),
                "--quiet", "--set", f"scenario.duration_s={duration!r}", "--set", "cosim.macro_step_s=1e-4",
                "--set", f"cosim.scheme={scheme}"]
         t0 = time.time()
-        proc = subprocess.Popen(cmd, cwd=tree, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        proc = subprocess.Popen(cmd, cwd=tree, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                env=None if env is None else dict(os.environ, **env))
         first_line = None
         lines = []
         assert proc.stdout is not None
@@ -92,38 +95,48 @@ def main() -> None:
     ap.add_argument("--scheme", default="jacobi")
     ap.add_argument("--duration", type=float, default=0.01, help="simulated seconds (default 0.01: 100 macro steps)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "startup.json"))
+    ap.add_argument("--lane", action="append", default=[], metavar="LABEL:VAR=VALUE[,VAR=VALUE]",
+                    help="the first tree with these environment variables, as a lane of its own")
     args = ap.parse_args()
     trees = [Path(t).resolve() for t in args.trees]
     os.environ.pop("COSIM_KEY_FILE", None)
-    for tree in trees:  # a first run each: the numba cache is keyed on the sources
-        phases(tree, args.scheme)
-    runs: dict[str, list[dict[str, float]]] = {str(t): [] for t in trees}
+    # (label, tree, environment): the trees as they are, then the first one under each --lane's variables
+    lanes: list[tuple[str, Path, dict[str, str]]] = [(str(t), t, {}) for t in trees]
+    for spec in args.lane:
+        label, _, assigns = spec.partition(":")
+        pairs = [a.partition("=") for a in assigns.split(",") if a]
+        if not label or any(not k or not sep for k, sep, _ in pairs):
+            raise SystemExit(f"error: --lane {spec!r}: expected LABEL:VAR=VALUE[,VAR=VALUE]")
+        lanes.append((label, trees[0], {k: v for k, _, v in pairs}))
+    for _, tree, env in lanes:  # a first run each: the numba cache is keyed on the sources
+        phases(tree, args.scheme, env=env)
+    runs: dict[str, list[dict[str, float]]] = {label: [] for label, _, _ in lanes}
     floors = []
     for r in range(args.rounds):
         floors.append(floor())
-        for tree in trees[r % len(trees):] + trees[:r % len(trees)]:
-            runs[str(tree)].append(phases(tree, args.scheme, args.duration))
+        for label, tree, env in lanes[r % len(lanes):] + lanes[:r % len(lanes)]:
+            runs[label].append(phases(tree, args.scheme, args.duration, env))
         print(f"round {r + 1}: " + ", ".join(f"{Path(t).name} {v[-1]['exit']:.2f} s" for t, v in runs.items())
               + f"; floor {floors[-1]:.2f} s", file=sys.stderr, flush=True)
     res: dict[str, object] = {"when": datetime.now(UTC).isoformat(timespec="seconds"), "scheme": args.scheme,
                               "duration_s": args.duration,
                               "rounds": args.rounds, "floor_s": statistics.median(floors), "floor_runs_s": floors,
                               "trees": {}}
-    first = runs[str(trees[0])]
-    for tree, rs in runs.items():
+    first = runs[lanes[0][0]]
+    for label, rs in runs.items():
         entry = {p: statistics.median(x[p] for x in rs) for p in PHASES}
-        if tree != str(trees[0]):
+        if label != lanes[0][0]:
             ratios = [b["exit"] / a["exit"] for a, b in zip(first, rs, strict=True)]
             entry["exit_ratio_median"] = statistics.median(ratios)
             entry["faster_rounds"] = sum(q < 1 for q in ratios)
-        res["trees"][tree] = {"median_s": entry, "runs": rs}  # type: ignore[index]
+        res["trees"][label] = {"median_s": entry, "runs": rs}  # type: ignore[index]
     Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
     print(f"floor (three interpreters with numpy and zenoh, a session each): {res['floor_s']:.2f} s")
-    for tree, d in res["trees"].items():  # type: ignore[attr-defined]
+    for label, d in res["trees"].items():  # type: ignore[attr-defined]
         m = d["median_s"]
         extra = (f"  (exit ratio to the first {m['exit_ratio_median']:.3f}, faster in {m['faster_rounds']} of "
                  f"{args.rounds})") if "exit_ratio_median" in m else ""
-        print(f"{tree}: " + ", ".join(f"{p} {m[p]:.2f}" for p in PHASES) + extra)
+        print(f"{label}: " + ", ".join(f"{p} {m[p]:.2f}" for p in PHASES) + extra)
 
 
 if __name__ == "__main__":

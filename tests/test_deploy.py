@@ -583,7 +583,8 @@ def test_launch_over_tls_listens_on_tls_only(warm: None, tmp_path: Path) -> None
                     pid = int(stat.parent.name)
                     if int(stat.read_text().rsplit(")", 1)[1].split()[1]) != launch.pid:
                         continue
-                    argv = (stat.parent / "cmdline").read_bytes().split(b"\0")
+                    # NUL-separated from an exec, one line from a fork's title (cosim.tools.forked)
+                    argv = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").split()
                     tls = {int(a.decode().rsplit(":", 1)[1]) for a in argv if a.startswith(b"tls/")}
                     ports = _listening_ports(pid)
                     if ports:

@@ -102,17 +102,21 @@ def wait_for(predicate, timeout: float, what: str) -> None:  # type: ignore[no-u
 
 
 @pytest.mark.parametrize("scheme", ["jacobi", "gauss-seidel", "iterative", "parallel-iterative:iqn-ils",
-                                    "iterative:aitken"])
+                                    "iterative:aitken", "iterative@exec"])
 def test_launch_is_bit_identical_to_in_process(scheme: str, tmp_path: Path) -> None:
     """Each participant process runs its own copy of the algorithm and the master a third, fed
-    from the records: the same bits as one process running it once."""
+    from the records: the same bits as one process running it once; whether launch forks its
+    children from its preloaded interpreter (the default) or execs them (``@exec``:
+    ``COSIM_LAUNCH_FORK=0``)."""
+    scheme, _, mode = scheme.partition("@")
+    env = dict(os.environ, COSIM_LAUNCH_FORK="0" if mode == "exec" else "1")
     scheme, _, acc = scheme.partition(":")
     sets = (f"cosim.scheme={scheme}", "cosim.macro_step_s=2e-4", f"cosim.acceleration={acc or 'none'}")
     out = tmp_path / "launch"
     cmd = [PY, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet"]
     for kv in sets:
         cmd += ["--set", kv]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert_identical(out, in_process(tmp_path, *sets))
     summary = json.loads((out / "summary.json").read_text())

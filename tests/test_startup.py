@@ -10,6 +10,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -38,7 +40,9 @@ def test_a_kernels_first_call_does_not_import_scipy_linalg_and_blas_still_works_
 
 
 def test_launch_starts_its_processes_without_numba() -> None:
-    """What ``cosim launch`` imports before it spawns the master and the participants."""
+    """What ``cosim launch`` imports for its own checks: a bad scenario is refused before numba
+    loads, and with ``COSIM_LAUNCH_FORK=0`` its exec'd children start from a light launch. (By
+    default it then loads the children's code once and forks them: the next tests.)"""
     got = fresh("""
         import json, sys
         from cosim.tools import cli
@@ -58,3 +62,65 @@ def test_the_roles_are_the_masters() -> None:
 
     assert harness.PARTICIPANTS is roles.PARTICIPANTS
     assert all(harness.participant_class(r).__module__.startswith(roles.node_module(r)) for r in roles.PARTICIPANTS)
+
+
+PROBE = '''
+import atexit, json, os, sys
+from pathlib import Path
+from cosim import auth
+key = auth.load()
+atexit.register(lambda: print("child's exit handler", flush=True))
+print(json.dumps({"name": __name__, "argv": sys.argv[1:], "probe": os.environ.get("PROBE"),
+                  "home": os.environ.get("HOME"), "key": key.hex(), "fd_env": "COSIM_KEY_FD" in os.environ,
+                  "cmdline": Path("/proc/self/cmdline").read_bytes().replace(bytes(1), b" ").decode().split(),
+                  "comm": Path("/proc/self/comm").read_text().strip()}))
+print("to stderr", file=sys.stderr)
+sys.exit(7)
+'''
+
+
+def test_a_forked_child_runs_its_module_as_python_m_would() -> None:
+    """``cosim.tools.forked.spawn``, the way launch starts its children: the module run as
+    ``__main__`` with its arguments, in the environment given, the key on a pipe that the child's
+    ``auth.load`` reads and closes, stdout and stderr to the log, ``ps``'s command line that of
+    the exec'd child it stands for, the exit status passed on, the child's exit handlers run and
+    the parent's not."""
+    got = fresh(f"""
+        import atexit, json, os, sys, tempfile
+        from pathlib import Path
+        from cosim.tools import forked
+        d = Path(tempfile.mkdtemp())
+        (d / "probe_mod").mkdir()
+        (d / "probe_mod" / "__init__.py").write_text("")
+        (d / "probe_mod" / "__main__.py").write_text({PROBE!r})
+        sys.path.insert(0, str(d))
+        log = d / "child.log"
+        atexit.register(lambda: log.open("a").write("parent's exit handler"))
+        forked.preload(["robot", "workpiece"])
+        argv = [sys.executable, "-m", "probe_mod", "--run", "r1"]
+        child = forked.spawn(argv, "probe_mod", {{"PROBE": "yes", "PATH": os.environ["PATH"]}}, "ab" * 32,
+                             lambda: None, log)
+        code = child.wait(timeout=60)
+        lines = log.read_text().splitlines()
+        print(json.dumps({{"code": code, "poll": child.poll(), "child": json.loads(lines[0]), "rest": lines[1:]}}))
+        sys.stdout.flush()
+        os._exit(0)
+    """)
+    assert got["code"] == 7 and got["poll"] == 7
+    child = got["child"]
+    assert child["name"] == "__main__" and child["argv"] == ["--run", "r1"] and child["probe"] == "yes"
+    assert child["home"] is None  # the environment given, not the parent's
+    assert child["key"] == "ab" * 32 and not child["fd_env"]
+    assert child["cmdline"][-4:] == ["-m", "probe_mod", "--run", "r1"]
+    assert child["comm"] == Path(sys.executable).name[:15]
+    assert got["rest"] == ["to stderr", "child's exit handler"]
+
+
+def test_forking_is_refused_in_one_line_for_a_bad_switch() -> None:
+    from cosim.tools import forked
+    from cosim.usage import UserError
+
+    assert forked.wanted({}) and not forked.wanted({"COSIM_LAUNCH_FORK": "0"})
+    with pytest.raises(UserError) as exc:
+        forked.wanted({"COSIM_LAUNCH_FORK": "maybe"})
+    assert str(exc.value) == "COSIM_LAUNCH_FORK = 'maybe': expected 1 or 0 (true/false, yes/no)"

@@ -194,10 +194,15 @@ def test_cosim_key_writes_an_owner_only_file_once(tmp_path: Path) -> None:
     assert again.returncode == 2 and "exists already" in again.stderr
 
 
-def test_launch_hands_its_children_a_fresh_key_through_a_pipe(tmp_path: Path) -> None:
-    """Not in argv, not in the environment, not in a file: a pipe per child."""
+@pytest.mark.parametrize("fork", ["1", "0"])
+def test_launch_hands_its_children_a_fresh_key_through_a_pipe(fork: str, tmp_path: Path) -> None:
+    """Not in argv, not in the environment, not in a file: a pipe per child, whether launch forks
+    its children (the default) or execs them (``COSIM_LAUNCH_FORK=0``). A forked child's
+    ``/proc/PID/environ`` is launch's, overwritten by its title (setproctitle): it is read for key
+    material all the same."""
     psutil = pytest.importorskip("psutil")
     env = {k: v for k, v in os.environ.items() if k != "COSIM_KEY_FILE"}
+    env["COSIM_LAUNCH_FORK"] = fork
     out = tmp_path / "out"
     # children live for their start-up (2-3 s of imports and handshake) and 10,000 steps: time to look
     cmd = [sys.executable, "-m", "cosim.cli", "launch", str(SHORT), "--out", str(out), "--quiet", "--no-record",
@@ -208,7 +213,8 @@ def test_launch_hands_its_children_a_fresh_key_through_a_pipe(tmp_path: Path) ->
         time.sleep(1.0)
         for child in psutil.Process(launch.pid).children():
             environ = child.environ()
-            assert "COSIM_KEY_FILE" not in environ and environ.get("COSIM_KEY_FD", "").isdigit()
+            assert "COSIM_KEY_FILE" not in environ
+            assert fork == "1" or environ.get("COSIM_KEY_FD", "").isdigit()
             for text in [*child.cmdline(), *environ.values()]:
                 assert not any(len(w) >= 64 and set(w) <= set("0123456789abcdef") for w in text.split()), text
         assert launch.wait(timeout=240) == 0, launch.stderr.read() if launch.stderr else ""

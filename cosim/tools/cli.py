@@ -395,11 +395,13 @@ def cmd_launch(args: argparse.Namespace) -> int:
     import uuid
 
     from cosim import auth, interrupts
+    from cosim.tools import forked
     from cosim.transport import check_run_id, free_port
     from master_node.roles import node_module
 
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
     _check_fmu(sc)
+    fork = forked.wanted()
     # the run's key: the user's (COSIM_KEY_FILE, to let other processes join), else a new one
     # per run, handed to each child through a pipe of its own (never argv, env or a file)
     insecure = os.environ.get("COSIM_INSECURE", "").strip().lower() in ("1", "true", "yes")
@@ -410,6 +412,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
     # with a certificate (COSIM_TLS_CERT/KEY, COSIM_TLS_CA) every link is TLS, as across hosts
     proto = "tls" if os.environ.get("COSIM_TLS_CERT", "").strip() else "tcp"
     endpoint = f"{proto}/127.0.0.1:{free_port()}"
+    # the children's code loaded once, here, and each child forked from it (cosim.tools.forked);
+    # before --out is made, so that a Ctrl-C meanwhile leaves nothing behind
+    fork = fork and forked.preload(sc.participants)
     out = Path(args.out)
     prepare_out(out, args.force)
     _writable(out)
@@ -421,7 +426,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         ([] if args.step_timeout is None else ["--step-timeout", repr(args.step_timeout)]) + \
         ([] if args.no_record else ["--record", str(out / "run.mcap")]) + \
         (["--rerun", *args.rerun] if args.rerun else []) + (["--reference", args.reference] if args.reference else [])
-    procs: dict[str, subprocess.Popen[bytes]] = {}
+    procs: dict[str, subprocess.Popen[bytes] | forked.Forked] = {}
     # the data plane: each participant listens on a port of its own and connects to the master
     # and to every participant before it, so that no link depends on Zenoh's gossip; which lets
     # the three use the low-latency transport (cosim.transport.config)
@@ -439,7 +444,12 @@ def cmd_launch(args: argparse.Namespace) -> int:
     tied = interrupts.parent_death_signal(signal.SIGTERM)
     interrupts.install()
 
-    def spawn(cmd: list[str], **kw: Any) -> subprocess.Popen[bytes]:
+    def spawn(cmd: list[str], log: Path | None = None, **kw: Any) -> subprocess.Popen[bytes] | forked.Forked:
+        if fork:
+            return forked.spawn(cmd, cmd[2], env, None if key is None else key.hex(), tied, log)
+        if log is not None:
+            with open(log, "wb") as log_file:
+                return spawn(cmd, stdout=log_file, stderr=subprocess.STDOUT)
         if key is None:
             return subprocess.Popen(cmd, env=env, preexec_fn=tied, **kw)  # noqa: PLW1509 (no threads here)
         read, write = os.pipe()
@@ -459,10 +469,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
         wired = [endpoint]
         for role in sc.participants:
             own = f"{proto}/127.0.0.1:{free_port()}"
-            with open(logs / f"{role}.log", "wb") as log_file:
-                procs[role] = spawn([sys.executable, "-m", node_module(role), "--run", run, "--listen", own,
-                                     *(x for ep in wired for x in ("--connect", ep))],
-                                    stdout=log_file, stderr=subprocess.STDOUT)
+            procs[role] = spawn([sys.executable, "-m", node_module(role), "--run", run, "--listen", own,
+                                 *(x for ep in wired for x in ("--connect", ep))], log=logs / f"{role}.log")
             wired.append(own)
         code = procs["master"].wait()
     except interrupts.Interrupted as exc:
