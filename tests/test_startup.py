@@ -124,3 +124,26 @@ def test_forking_is_refused_in_one_line_for_a_bad_switch() -> None:
     with pytest.raises(UserError) as exc:
         forked.wanted({"COSIM_LAUNCH_FORK": "maybe"})
     assert str(exc.value) == "COSIM_LAUNCH_FORK = 'maybe': expected 1 or 0 (true/false, yes/no)"
+
+
+def test_a_child_that_cannot_be_started_stops_the_run_in_one_line(tmp_path: Path) -> None:
+    """The workpiece's fork refused (as with no memory left): one line naming it, the master and
+    the robot already started are stopped (the SIGTERM launch sends the robot the moment it is
+    forked is not lost in its start: "did not stop, killing it" is launch's last resort), the exit
+    status is 1, no traceback."""
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(f"""
+        import errno, os, sys
+        real, calls = os.fork, []
+        def fork():
+            calls.append(1)
+            if len(calls) == 3:  # master, robot, then the workpiece
+                raise OSError(errno.ENOMEM, os.strerror(errno.ENOMEM))
+            return real()
+        os.fork = fork
+        from cosim.tools.cli import main
+        sys.exit(main(["launch", "scenarios/short.toml", "--out", {str(tmp_path / "out")!r}, "--quiet",
+                       "--set", "scenario.duration_s=0.05"]))
+    """)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    assert "launch: cannot start the workpiece process (Cannot allocate memory); stopping the run" in proc.stderr
+    assert "did not stop" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

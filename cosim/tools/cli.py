@@ -464,15 +464,25 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     print(f"launch: run {run} of {sc.name} on {endpoint} -> {out}", flush=True)
     code: int | None = None
+    starting, not_started = "master", False
     try:
         procs["master"] = spawn(master_cmd)
         wired = [endpoint]
         for role in sc.participants:
+            starting = role
             own = f"{proto}/127.0.0.1:{free_port()}"
             procs[role] = spawn([sys.executable, "-m", node_module(role), "--run", run, "--listen", own,
                                  *(x for ep in wired for x in ("--connect", ep))], log=logs / f"{role}.log")
             wired.append(own)
         code = procs["master"].wait()
+    except OSError as exc:  # fork or exec refused (no memory, too many processes): the ones started stop
+        interrupts.finishing()
+        print(f"launch: cannot start the {starting} process ({exc.strerror or exc}); stopping the run",
+              file=sys.stderr)
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        not_started = True
     except interrupts.Interrupted as exc:
         interrupts.finishing()
         print(f"launch: {exc.reason}, stopping the run (the master writes what was computed)", file=sys.stderr)
@@ -490,6 +500,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
                 print(f"launch: {name} did not stop, killing it", file=sys.stderr)
                 proc.kill()
                 proc.wait(timeout=5)
+    if not_started:
+        return 1
     if "master" in procs and procs["master"].returncode is not None:
         code = procs["master"].returncode
     if code is not None and code < 0:

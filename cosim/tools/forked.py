@@ -120,11 +120,21 @@ def spawn(args: Sequence[str], module: str, env: dict[str, str], key_hex: str | 
     on a pipe (``COSIM_KEY_FD``) when given, stdout and stderr to ``log`` when given."""
     for stream in (sys.stdout, sys.stderr):
         stream.flush()  # else what is buffered now would be written by the child too
-    pid = os.fork()
+    # Python clears the signals a child caught before its after-fork handling: one sent the moment
+    # it exists (a stop of launch as it starts) would be lost, and the child run on. Blocked over
+    # the fork, it stays pending in the kernel until the child unblocks it, and is handled then.
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, (signal.SIGINT, signal.SIGTERM))
+    try:
+        pid = os.fork()
+    except OSError:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        raise
     if pid:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         return Forked(pid, args)
     code = 1
     try:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         tied()
         atexit._clear()  # launch's exit handlers are launch's
         os.environ.clear()
