@@ -147,3 +147,18 @@ def test_a_child_that_cannot_be_started_stops_the_run_in_one_line(tmp_path: Path
     assert proc.returncode == 1, proc.stderr
     assert "launch: cannot start the workpiece process (Cannot allocate memory); stopping the run" in proc.stderr
     assert "did not stop" not in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_launch_with_its_stdout_closed_runs(tmp_path: Path) -> None:
+    """`cosim launch ... >&-`: a forked participant's log then comes as descriptor 1, and its key
+    pipe after it (the other way round, the log's dup2 would take the pipe's place)."""
+    import shlex
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "cosim.cli", "launch", "scenarios/short.toml", "--out", str(out), "--quiet",
+           "--set", "scenario.duration_s=0.05"]
+    proc = subprocess.run(["sh", "-c", f"exec {shlex.join(cmd)} >&-"], cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((out / "summary.json").read_text())["status"] == "ok"
+    assert "ready in run" in (out / "logs" / "robot.log").read_text()

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import io
 import os
 import runpy
 import signal
@@ -119,7 +120,8 @@ def spawn(args: Sequence[str], module: str, env: dict[str, str], key_hex: str | 
     child would have had, ``[python, -m, module, ...]``) in environment ``env``, with the run key
     on a pipe (``COSIM_KEY_FD``) when given, stdout and stderr to ``log`` when given."""
     for stream in (sys.stdout, sys.stderr):
-        stream.flush()  # else what is buffered now would be written by the child too
+        if stream is not None:  # None: launch started with that descriptor closed
+            stream.flush()  # else what is buffered now would be written by the child too
     # Python clears the signals a child caught before its after-fork handling: one sent the moment
     # it exists (a stop of launch as it starts) would be lost, and the child run on. Blocked over
     # the fork, it stays pending in the kernel until the child unblocks it, and is handled then.
@@ -139,18 +141,25 @@ def spawn(args: Sequence[str], module: str, env: dict[str, str], key_hex: str | 
         atexit._clear()  # launch's exit handlers are launch's
         os.environ.clear()
         os.environ.update(env)
-        if key_hex is not None:
+        if log is not None:  # first: with launch's stdout closed the log may come as descriptor 1
+            fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            for target in (1, 2):
+                if fd != target:
+                    os.dup2(fd, target)
+            if fd > 2:
+                os.close(fd)
+            if sys.stdout is None:
+                sys.stdout = open(1, "w", closefd=False)  # noqa: SIM115  (the process's, to its end)
+            if sys.stderr is None:
+                sys.stderr = open(2, "w", closefd=False)  # noqa: SIM115
+        if key_hex is not None:  # after the log: the pipe takes a descriptor nothing else will
             read, write = os.pipe()
             os.write(write, key_hex.encode())  # 64 bytes: the pipe holds them until read
             os.close(write)
             os.environ["COSIM_KEY_FD"] = str(read)
-        if log is not None:
-            fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-            os.dup2(fd, 1)
-            os.dup2(fd, 2)
-            os.close(fd)
         for stream in (sys.stdout, sys.stderr):
-            stream.reconfigure(line_buffering=True, write_through=True)  # type: ignore[union-attr]  # PYTHONUNBUFFERED
+            if isinstance(stream, io.TextIOWrapper):  # as PYTHONUNBUFFERED makes them
+                stream.reconfigure(line_buffering=True, write_through=True)
         _title(" ".join(args))
         sys.argv = [module, *args[3:]]
         runpy.run_module(module, run_name="__main__", alter_sys=True)
@@ -168,8 +177,9 @@ def spawn(args: Sequence[str], module: str, env: dict[str, str], key_hex: str | 
         try:
             threading._shutdown()  # type: ignore[attr-defined]  # as at an interpreter's exit
             atexit._run_exitfuncs()
-            sys.stdout.flush()
-            sys.stderr.flush()
+            for stream in (sys.stdout, sys.stderr):
+                if stream is not None:
+                    stream.flush()
         except BaseException:  # noqa: BLE001
             pass
         os._exit(code)
