@@ -175,6 +175,13 @@ def test_connect_sink_delivers_the_recorded_values(tmp_path: Path, mono: Path) -
             assert time.monotonic() < deadline and server.poll() is None, "rerun --save did not start"
             time.sleep(0.1)
         cosim("replay", str(mono / "run.mcap"), "--rerun", "connect", f"rerun+http://127.0.0.1:{port}/proxy")
+        # the replay has flushed to the server, which writes what it got as it gets it: let the
+        # file settle before the stop (a SIGINT while it still wrote cut the last chunks, 16383
+        # of 20000 values, once in CI on a loaded machine)
+        settle_until, size = time.monotonic() + 30, -1
+        while time.monotonic() < settle_until and rrd.exists() and rrd.stat().st_size != size:
+            size = rrd.stat().st_size
+            time.sleep(1.0)
     finally:
         for child in psutil.Process(server.pid).children(recursive=True) or [psutil.Process(server.pid)]:
             child.send_signal(signal.SIGINT)
