@@ -92,7 +92,8 @@ def check_environment(environ: dict[str, str] | None = None) -> None:
         raise ConfigError(f"COSIM_MODE = {get('COSIM_MODE')!r}: expected peer or client")
     if get("COSIM_RUN"):
         check_run_id(get("COSIM_RUN"), "COSIM_RUN")
-    for name in ("COSIM_LOWLATENCY", "COSIM_INSECURE", "COSIM_ZENOH_AUTH", "COSIM_SEAL", "COSIM_WIRED"):
+    for name in ("COSIM_LOWLATENCY", "COSIM_INSECURE", "COSIM_ZENOH_AUTH", "COSIM_SEAL", "COSIM_WIRED",
+                 "COSIM_LAUNCH_FORK"):
         if get(name).lower() not in _FLAGS:
             raise ConfigError(f"{name} = {get(name)!r}: expected 1 or 0 (true/false, yes/no)")
     check_runtime(env.get("ZENOH_RUNTIME", ""))

@@ -118,11 +118,12 @@ def test_a_forked_child_runs_its_module_as_python_m_would() -> None:
 
 def test_forking_is_refused_in_one_line_for_a_bad_switch() -> None:
     from cosim.tools import forked
-    from cosim.usage import UserError
+    from cosim.transport import ConfigError
+    from cosim.usage import check_environment
 
     assert forked.wanted({}) and not forked.wanted({"COSIM_LAUNCH_FORK": "0"})
-    with pytest.raises(UserError) as exc:
-        forked.wanted({"COSIM_LAUNCH_FORK": "maybe"})
+    with pytest.raises(ConfigError) as exc:
+        check_environment({"COSIM_LAUNCH_FORK": "maybe"})
     assert str(exc.value) == "COSIM_LAUNCH_FORK = 'maybe': expected 1 or 0 (true/false, yes/no)"
 
 

@@ -401,7 +401,6 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
     sc = _scenario(args)  # fail early, with the one-line error, before any process starts
     _check_fmu(sc)
-    fork = forked.wanted()
     # the run's key: the user's (COSIM_KEY_FILE, to let other processes join), else a new one
     # per run, handed to each child through a pipe of its own (never argv, env or a file)
     insecure = os.environ.get("COSIM_INSECURE", "").strip().lower() in ("1", "true", "yes")
@@ -414,7 +413,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     endpoint = f"{proto}/127.0.0.1:{free_port()}"
     # the children's code loaded once, here, and each child forked from it (cosim.tools.forked);
     # before --out is made, so that a Ctrl-C meanwhile leaves nothing behind
-    fork = fork and forked.preload(sc.participants)
+    fork = forked.wanted() and forked.preload(sc.participants)
     out = Path(args.out)
     prepare_out(out, args.force)
     _writable(out)

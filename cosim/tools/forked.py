@@ -31,31 +31,25 @@ import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from cosim.usage import UserError
-
 ENV = "COSIM_LAUNCH_FORK"
 
 
 def wanted(environ: dict[str, str] | None = None) -> bool:
-    """Whether launch forks its children (the default on Linux), from ``COSIM_LAUNCH_FORK``."""
+    """Whether launch forks its children (the default on Linux), from ``COSIM_LAUNCH_FORK``
+    (a bad value is refused with the other flags, by cosim.usage.check_environment)."""
     env = os.environ if environ is None else environ
-    value = env.get(ENV, "").strip().lower()
-    if value not in ("", "0", "1", "false", "true", "no", "yes"):
-        raise UserError(f"{ENV} = {value!r}: expected 1 or 0 (true/false, yes/no)")
-    return value not in ("0", "false", "no") and hasattr(os, "fork") and sys.platform == "linux"
+    off = env.get(ENV, "").strip().lower() in ("0", "false", "no")
+    return not off and hasattr(os, "fork") and sys.platform == "linux"
 
 
 def preload(roles: Sequence[str]) -> bool:
     """Import what the master and the participants of ``roles`` run and start numba; False (and
     nothing forked later) if this process then has threads that a fork would not carry over."""
-    import importlib
-
     from cosim import algorithms, fmu, node  # noqa: F401  (the participants' entry point)
     from master_node import harness, process  # noqa: F401  (the master's)
-    from master_node.roles import PARTICIPANTS
 
     for role in roles:
-        importlib.import_module(PARTICIPANTS[role].partition(":")[0])
+        harness.participant_class(role)  # imports the role's model
     algorithms.warm_up()
     with contextlib.suppress(ImportError):
         # here, before a child changes its environment: it takes over argv's and environ's memory
